@@ -4,8 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# System libraries: EGL + Mesa for MuJoCo's offscreen rendering on the CPU.
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0)
+# System libraries: EGL + Mesa for MuJoCo's offscreen rendering on the CPU; libusb for open3d.
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 libusb-1.0-0)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

@@ -99,10 +99,58 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--force", action="store_true", help="replace --out if it is not empty")
     y.add_argument("--json", action="store_true", help="print the recording's summary as one JSON line")
 
+    x = sub.add_parser("extract", help="extract an object-relative demonstration from an egocentric recording")
+    x.add_argument("recording", metavar="REC")
+    x.add_argument("--out", required=True, help="output demo folder (must not exist, unless --force)")
+    x.add_argument("--hands", choices=("mediapipe", "simulated"), default="mediapipe",
+                   help="hand keypoint detector (simulated: synthetic recordings only, from their truth)")
+    x.add_argument("--seed", type=_seed, default=0, help="seed of the simulated detector")
+    x.add_argument("--force", action="store_true", help="replace --out if it exists")
+    x.add_argument("--json", action="store_true", help="print a summary of the demo as one JSON line")
+
+    sc = sub.add_parser("score-extraction", help="score a demo against its synthetic recording's ground truth")
+    sc.add_argument("demo", metavar="DEMO")
+    sc.add_argument("--truth", required=True, metavar="REC", help="the synthetic recording it was extracted from")
+    sc.add_argument("--json", action="store_true", help="print the scores as one JSON line")
+
     hd = sub.add_parser("hands", help="detect hand keypoints in photos (MediaPipe HandLandmarker, offline)")
     hd.add_argument("images", nargs="+", metavar="IMAGE")
     hd.add_argument("--json", action="store_true", help="print one JSON object with every detection")
     return p
+
+
+def cmd_extract(args) -> int:
+    from pathlib import Path
+
+    from egoshot.data.extract import ExtractConfig, extract, write_demo
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise UserError(f"{out} already exists: choose another --out or pass --force to replace it")
+    demo = extract(args.recording, ExtractConfig(hands=args.hands, seed=args.seed))
+    write_demo(demo, args.recording, out, force=args.force)
+    summary = {"demo": str(out), "frames": demo.n_frames, "samples": len(demo.frames), "hand": demo.meta["hand"],
+               "objects": demo.objects, "events": demo.events, "segments": demo.segments,
+               "frames_per_second": demo.meta["frames_per_second"]}
+    events = ", ".join(f"{e['event']}@{e['frame']}" for e in demo.events)
+    print(f"wrote {out}: {len(demo.frames)} of {demo.n_frames} frames with the {demo.meta['hand']} hand, "
+          f"{len(demo.events)} gripper events ({events}), {len(demo.segments)} segments; plots in {out / 'plots'}")
+    if args.json:
+        print(json.dumps(summary))
+    return 0
+
+
+def cmd_score_extraction(args) -> int:
+    from egoshot.evaluation.extraction import score_extraction
+
+    scores = score_extraction(args.demo, args.truth)
+    print(f"gripper position RMSE {100 * scores['gripper_position_rmse_m']:.2f} cm (object frame: "
+          f"{scores['object']}), rotation {scores['gripper_rotation_error_deg']:.1f} deg, events in order: "
+          f"{scores['events_in_order']} (error {scores['event_error_frames']} frames), segment starts error "
+          f"{scores['segment_error_frames']} frames, hand kept in {100 * scores['hand_detection_rate']:.0f}% of frames")
+    if args.json:
+        print(json.dumps(scores))
+    return 0
 
 
 def cmd_hands(args) -> int:
@@ -245,7 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = build_parser().parse_args(argv)
     handlers = {"tasks": cmd_tasks, ("sim", "experts"): cmd_sim_experts, ("sim", "render"): cmd_sim_render,
-                "synth": cmd_synth, "hands": cmd_hands}
+                "synth": cmd_synth, "hands": cmd_hands, "extract": cmd_extract,
+                "score-extraction": cmd_score_extraction}
     key = args.command if args.command != "sim" else ("sim", args.sim_command)
     try:
         return handlers[key](args)

@@ -25,6 +25,7 @@ class HandDetection:
     confidence: np.ndarray  # (21,) per-keypoint confidence in [0, 1]
     handedness: str  # "left" or "right", as the detector labels it
     score: float  # hand presence score in [0, 1]
+    shape: np.ndarray | None = None  # (21, 3) metric 3D keypoints about the hand's centre, camera axes
 
 
 @dataclass
@@ -34,6 +35,8 @@ class SimulatedDetectorConfig:
     Defaults: MediaPipe Hands (Zhang et al. 2020, arXiv:2006.10214) reports a keypoint error of
     13.4 % of the palm size for its model trained on real + synthetic data; we read it as the mean
     Euclidean error per keypoint, normalised by the palm size in the image (wrist to middle knuckle).
+    The metric 3D hand shape (MediaPipe's "world landmarks") gets the same relative error in 3D: the
+    paper gives no separate figure for it.
     On the real photos in shared/data/real/hand_photos the MediaPipe HandLandmarker found 11 of 12
     hands, hence a 5 % miss rate on fully visible hands (clean, centred photos are the easy case).
     """
@@ -49,6 +52,7 @@ class SimulatedDetectorConfig:
     hidden_miss_rate: float = 0.9  # misses on a mostly hidden hand
     flip_rate: float = 0.02  # chance per frame that a left/right label flip starts
     flip_mean_frames: float = 3.0  # mean length of a flipped run (geometric)
+    shape_relative_error: float = 0.134  # mean 3D keypoint error of the hand shape / palm length (m / m)
 
 
 class SimulatedHandDetector:
@@ -117,8 +121,17 @@ class SimulatedHandDetector:
             label = other if flipped_for > 0 else self.hand
             flipped_for = max(0, flipped_for - 1)
             score = float(np.clip(0.55 + 0.4 * vis.mean() + rng.normal(0, 0.03), 0, 1))
-            out.append(HandDetection(noisy, conf, label, score))
+            out.append(HandDetection(noisy, conf, label, score, self._noisy_shape(i, rng)))
         return out
+
+    def _noisy_shape(self, i: int, rng: np.random.Generator) -> np.ndarray:
+        """The true keypoints about their centre, in camera axes, with the configured 3D error."""
+        T_cw = np.linalg.inv(self.T_wc[i])
+        cam = self.joints[i] @ T_cw[:3, :3].T
+        palm = np.linalg.norm(cam[9] - cam[0])
+        sigma = self.config.shape_relative_error * palm / np.sqrt(8 / np.pi)  # mean of a 3D Gaussian's norm
+        cam = cam + rng.normal(size=cam.shape) * sigma
+        return cam - cam.mean(axis=0)
 
     def describe(self) -> dict:
         return {"backend": self.backend, "seed": self.seed, **asdict(self.config)}

@@ -4,18 +4,24 @@ from __future__ import annotations
 
 import numpy as np
 
-# A keypoint is a joint centre inside a finger; the depth camera sees the skin in front of it.
-JOINT_BEHIND_SURFACE = 0.008  # m, about a finger's radius
+# A keypoint is a joint centre inside the hand; the depth camera sees the skin in front of it: about
+# a finger's radius for finger joints, half the palm's thickness for the wrist and the knuckles.
+PALM = (0, 1, 5, 9, 13, 17)
+JOINT_BEHIND_SURFACE = np.full(21, 0.008)
+JOINT_BEHIND_SURFACE[list(PALM)] = 0.012
 
 
 def lift_keypoints(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, radius: int = 3, near_band: float = 0.025,
-                   surface_offset: float = JOINT_BEHIND_SURFACE) -> tuple[np.ndarray, np.ndarray]:
+                   surface_offset: float | np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame 3D points (N, 3) of pixel keypoints ``uv`` (N, 2), and which could be lifted (N,).
 
     Each depth is the median of a (2 radius + 1)^2 patch after dropping holes (0) and everything more
     than ``near_band`` behind the patch's nearest quarter: at a finger's edge that drops the background,
     and where another finger is in front, it keeps the front one (the detector's pixel is on it).
     """
+    if surface_offset is None:  # a whole hand gets per-joint offsets, other points a finger's
+        surface_offset = JOINT_BEHIND_SURFACE if len(uv) == 21 else float(JOINT_BEHIND_SURFACE[8])
+    offsets = np.broadcast_to(surface_offset, len(uv))
     h, w = depth.shape
     pts = np.zeros((len(uv), 3))
     ok = np.zeros(len(uv), bool)
@@ -28,7 +34,46 @@ def lift_keypoints(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, radius: int
         if vals.size < 3:
             continue
         near = np.percentile(vals, 25)
-        z = float(np.median(vals[vals <= near + near_band])) + surface_offset
+        z = float(np.median(vals[vals <= near + near_band])) + offsets[j]
         pts[j] = [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]
         ok[j] = True
     return pts, ok
+
+
+DEPTH_SIGMA = 0.01  # m: how far a keypoint's patch depth may be from the true joint when it is seen
+ROTATION_PRIOR = 0.3  # rad: the shape's axes are the camera's up to about this much
+
+
+def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np.ndarray,
+              confidence: np.ndarray | None = None) -> np.ndarray | None:
+    """Camera-frame 3D keypoints (21, 3) of one detected hand, or None if its depth cannot be found.
+
+    Depth at one keypoint's pixel is unreliable: fingers are thin, a joint is often hidden behind the
+    hand or the forearm, and a detector's pixel error easily lands on the background.  So with the
+    detector's metric hand ``shape`` (21 keypoints about the hand's centre, camera axes), the hand is
+    placed as a rigid body: its translation and a small rotation are fitted to the 2D keypoints and,
+    with a robust (Cauchy) loss that ignores the hidden and the missed ones, to the keypoints' depths.
+    Without a shape, each keypoint is lifted on its own.
+    """
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    pts, ok = lift_keypoints(uv, depth, K)
+    if shape is None:
+        return pts if ok.all() else None
+    seen = np.flatnonzero(ok)
+    if len(seen) < 5:
+        return None
+    conf = np.ones(len(uv)) if confidence is None else np.clip(confidence, 0.05, 1.0)
+    sigma_px = max(2.0, 0.134 * float(np.linalg.norm(uv[9] - uv[0])))  # a detector's typical pixel error
+    t0 = np.median(pts[seen] - shape[seen], axis=0)
+
+    def residuals(x):
+        X = Rotation.from_rotvec(x[:3]).apply(shape) + x[3:]
+        z = np.maximum(X[:, 2], 1e-3)
+        proj = np.stack([X[:, 0] / z * K[0, 0] + K[0, 2], X[:, 1] / z * K[1, 1] + K[1, 2]], axis=1)
+        reproj = ((proj - uv) / sigma_px * np.sqrt(conf)[:, None]).ravel()
+        return np.concatenate([reproj, (X[seen, 2] - pts[seen, 2]) / DEPTH_SIGMA, x[:3] / ROTATION_PRIOR])
+
+    sol = least_squares(residuals, np.concatenate([np.zeros(3), t0]), loss="cauchy", f_scale=1.0)
+    return Rotation.from_rotvec(sol.x[:3]).apply(shape) + sol.x[3:]

@@ -71,12 +71,14 @@ class MediaPipeHandDetector:
         else:
             result = self._landmarker.detect(image)
         hands = []
-        for landmarks, handedness in zip(result.hand_landmarks, result.handedness):
+        for landmarks, world, handedness in zip(result.hand_landmarks, result.hand_world_landmarks,
+                                                result.handedness):
             uv = np.array([[lm.x * w, lm.y * h] for lm in landmarks])
+            shape = np.array([[lm.x, lm.y, lm.z] for lm in world])
             top = handedness[0]
             label = {"Left": "right", "Right": "left"}.get(top.category_name, top.category_name.lower())
             score = float(top.score)
-            hands.append(HandDetection(uv, np.full(len(uv), score), label, score))
+            hands.append(HandDetection(uv, np.full(len(uv), score), label, score, shape - shape.mean(axis=0)))
         return sorted(hands, key=lambda d: -d.score)
 
     def close(self) -> None:

@@ -1,0 +1,1 @@
+"""Demonstrations: the demo format written by extract, and its export."""

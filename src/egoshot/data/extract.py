@@ -1,0 +1,332 @@
+"""``egoshot extract``: one egocentric RGB-D recording -> an object-relative demonstration.
+
+The steps (core paper sec. 4.1; interaction-centric paper sec. III-A..C):
+
+1. Hands: a detector per frame (MediaPipe or the simulated one); frames whose hand label differs
+   from the demo's hand (a left/right switch) are dropped; each kept hand is placed in 3D from its
+   keypoints, its metric shape and the depth (``lift_hand``); the gripper pose comes from the thumb
+   and index tips.
+2. Objects: at the first frame with a hand, the table plane is fitted and what stands on it is
+   clustered (or the recording's masks/ give the objects); the cluster that holds the hand is the
+   hand.  Each object is tracked by ICP, predicted by the camera's motion (from the largest free
+   object) or, while the fingers hold it, by the hand's.
+3. Object-relative motion: T_obj_gripper = T_cam_obj^-1 T_cam_gripper per frame, so the camera's
+   motion cancels; it is smoothed without lag (centred filters, never across an event).
+4. Keyframes from the fingertips' distance to the objects (<5 mm, with hysteresis), segments by PELT,
+   directional actions.
+
+Nothing is written unless every step succeeds.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from egoshot import __version__
+from egoshot import geometry as geo
+from egoshot.data.demo import Demo
+from egoshot.errors import UserError
+from egoshot.motion.gripper import INDEX_TIP, THUMB_TIP, gripper_from_hand
+from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, closed_status, gripper_events,
+                                      interaction_segments)
+from egoshot.motion.trajectory import directional_actions, hampel, runs, smooth, smooth_poses
+from egoshot.perception.lifting import lift_hand
+from egoshot.perception.segmentation import backproject, cluster_objects, fit_table
+from egoshot.perception.tracking import ObjectTracker, object_frame
+from egoshot.recording.reader import Recording
+
+FAR = 0.15  # m: distances are capped here (no hand near the object counts as this far)
+TABLE_CLEARANCE = 0.008  # m: points this low in an object's frame are the table it stands on
+ON_MODEL = 0.003  # m: a scene point this close to an object's model is the object
+HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or bones are the hand
+FOREARM = (0.30, 0.05)  # m: length and radius of the forearm behind the wrist, removed like the hand
+BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
+         (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
+
+
+@dataclass
+class ExtractConfig:
+    hands: str = "mediapipe"  # or "simulated" (synthetic recordings only)
+    smoothing_window: int = 9  # samples of the centred Savitzky-Golay filter (0.3 s at 30 fps)
+    depth_stride: int = 2  # use every 2nd depth pixel in rows and columns for the scene cloud
+    hold_distance: float = 0.008  # m: the hand this close to an object => it moves with the hand
+    events: EventConfig = field(default_factory=EventConfig)
+    segments: SegmentConfig = field(default_factory=SegmentConfig)
+    seed: int = 0
+    allow_no_events: bool = False  # for diagnosis: keep a demo in which the hand never touches an object
+
+
+def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of each point (P, 3) to each segment a[j]-b[j] ((S, 3) each): (P, S)."""
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    ab = b - a
+    ap = points[:, None, :] - a[None]
+    t = np.clip(np.einsum("psk,sk->ps", ap, ab) / np.maximum(np.einsum("sk,sk->s", ab, ab), 1e-12), 0, 1)
+    return np.linalg.norm(ap - t[..., None] * ab[None], axis=2)
+
+
+def hand_points(points: np.ndarray, kp: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(the hand's points, the rest, without the forearm): near the hand's bones, with clearance."""
+    if kp is None or not len(points):
+        return points[:0], points
+    hand = np.zeros(len(points), bool)
+    centre = kp.mean(axis=0)
+    near = np.flatnonzero(np.linalg.norm(points - centre, axis=1)
+                          < np.linalg.norm(kp - centre, axis=1).max() + HAND_CLEARANCE)
+    bones = np.array(BONES)
+    hand[near] = _segment_distance(points[near], kp[bones[:, 0]], kp[bones[:, 1]]).min(axis=1) < HAND_CLEARANCE
+    back = kp[0] - kp[9]
+    back /= max(np.linalg.norm(back), 1e-9)
+    arm = _segment_distance(points, kp[0], kp[0] + FOREARM[0] * back)[:, 0] < FOREARM[1]
+    return points[hand], points[~hand & ~arm]
+
+
+def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.ndarray, T_cam_obj: np.ndarray
+                         ) -> float:
+    """The gap (m) between the object's model and the observed surface of the thumb's and the index
+    finger's tips -- the larger of the two, since a pinch needs both -- robust to stray points.
+
+    Hand points that lie on the model (within a voxel) are the object itself, seen between the
+    fingers; those at the table (the object frame's z = 0) are the table.
+    """
+    if kp is None or len(hand) == 0:
+        return np.inf
+    hand = hand[geo.transform_points(np.linalg.inv(T_cam_obj), hand)[:, 2] > TABLE_CLEARANCE]
+    tree = cKDTree(model_cam)
+    gaps = []
+    for a, b in ((THUMB_TIP - 1, THUMB_TIP), (INDEX_TIP - 1, INDEX_TIP)):
+        tip = hand[_segment_distance(hand, kp[a], kp[b])[:, 0] < HAND_CLEARANCE]
+        d = tree.query(tip)[0] if len(tip) else np.zeros(0)
+        d = np.sort(d[d > ON_MODEL])
+        gaps.append(float(d[min(2, len(d) - 1)]) if len(d) else np.inf)
+    return max(gaps)
+
+
+def _detector(rec: Recording, config: ExtractConfig):
+    if config.hands == "simulated":
+        from egoshot.perception.hands import SimulatedHandDetector
+
+        dets = SimulatedHandDetector.from_recording(rec.path, seed=config.seed).detect_all()
+        return lambda i, rgb: [] if dets[i] is None else [dets[i]], False
+    if config.hands == "mediapipe":
+        from egoshot.perception.mediapipe_hands import MediaPipeHandDetector
+
+        mp = MediaPipeHandDetector(video=True)
+        return lambda i, rgb: mp.detect(rgb, timestamp_ms=round(1000 * i / rec.fps)), True
+    raise UserError(f"unknown hand detector {config.hands!r}: use mediapipe or simulated")
+
+
+def _read_masks(rec: Recording, i: int) -> np.ndarray | None:
+    path = rec.path / "masks" / f"{i:06d}.png"
+    if not path.is_file():
+        return None
+    from PIL import Image
+
+    mask = np.asarray(Image.open(path))
+    if mask.shape[:2] != (rec.camera.height, rec.camera.width):
+        raise UserError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the frames are "
+                        f"{rec.camera.width}x{rec.camera.height}")
+    return mask if mask.ndim == 2 else mask[..., 0]
+
+
+def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progress: bool | None = None) -> Demo:
+    """The demo of one recording (see the module docstring); raises UserError with what went wrong."""
+    from tqdm import tqdm
+
+    t_start = time.perf_counter()
+    rec = Recording(rec_path)
+    K = rec.camera.color.K
+    detect, needs_color = _detector(rec, config)
+    n = len(rec)
+    detections: list = [None] * n
+    kp_cam = np.full((n, 21, 3), np.nan)
+    trackers: list[ObjectTracker] = []
+    T_cam_objs = np.full((0, n, 4, 4), np.nan)
+    dist = np.full((0, n), np.inf)  # per object and frame: the hand's distance to it
+    held: list = []  # per object: T_gripper_obj while the fingers hold it
+    plane = None
+    use_masks = (rec.path / "masks").is_dir()
+    for i in tqdm(range(n), desc="extract", unit="frame", disable=None if progress is None else not progress):
+        hands = detect(i, rec.color(i) if needs_color else None)
+        depth = rec.depth(i)
+        if hands:
+            detections[i] = hands[0]
+            kp = lift_hand(hands[0].keypoints, hands[0].shape, depth, K, hands[0].confidence)
+            if kp is not None:
+                kp_cam[i] = kp
+        kp = kp_cam[i] if np.isfinite(kp_cam[i, 0, 0]) else None
+        masks = _read_masks(rec, i) if use_masks else None
+        if not trackers:
+            if kp is None:
+                continue
+            plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
+            trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
+            T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
+            dist = np.full((len(trackers), n), np.inf)
+            held = [None] * len(trackers)
+            for k, tr in enumerate(trackers):
+                T_cam_objs[k, i] = tr.T
+            continue
+        _track(trackers, held, depth, K, kp, masks, config, i, dist)
+        for k, tr in enumerate(trackers):
+            T_cam_objs[k, i] = tr.T
+    elapsed = time.perf_counter() - t_start
+    return _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist, plane, elapsed)
+
+
+def _segment_objects(rec, i, depth, K, kp, masks, config) -> tuple:
+    """The table plane and the named object clouds (camera frame) at the reference frame i."""
+    scene = backproject(depth, K, config.depth_stride)
+    plane = fit_table(scene, seed=config.seed)
+    if plane is None:
+        raise UserError(f"{rec.path}: frame {i}: no table plane in the depth image ({len(scene)} valid depth "
+                        "points); the table must be in view when the hand first appears")
+    if masks is not None:
+        labels = [v for v in np.unique(masks) if v != 0]
+        found = [(f"object_{v}", hand_points(backproject(depth, K, config.depth_stride, masks == v), kp)[1])
+                 for v in labels]
+        found = [(name, c) for name, c in found if len(c) >= 20]
+        if not found:
+            raise UserError(f"{rec.path}/masks/{i:06d}.png: the mask marks no object with depth at frame {i}")
+        return plane, found
+    clusters = cluster_objects(scene, plane)
+    tree_hand = cKDTree(kp)
+    objects = [c for c in clusters if tree_hand.query(c, distance_upper_bound=0.04)[0].min() > 0.04]
+    if not objects:
+        raise UserError(f"{rec.path}: frame {i} (the first with a hand): nothing but the hand stands on the table "
+                        f"({len(clusters)} clusters); the object must be in view, or give masks/ (one PNG per frame)")
+    return plane, [(f"object_{k}", c) for k, c in enumerate(objects)]
+
+
+def _track(trackers, held, depth, K, kp, masks, config, i, dist) -> None:
+    """Move every tracker to frame i and measure the hand's distance to each object.
+
+    An object the hand is away from is tracked by ICP, the largest first: its motion is the camera's
+    and predicts the others'.  An object the hand is at keeps that prediction (the fingers would pull
+    ICP away), unless the hand holds it: then it is predicted to move with the hand, and ICP corrects
+    it where enough of it is still seen.
+    """
+    T_grip = gripper_from_hand(kp)[0] if kp is not None else None
+    scene_all = backproject(depth, K, config.depth_stride)
+    order = sorted(range(len(trackers)), key=lambda k: (held[k] is not None, -len(trackers[k].points)))
+    camera_motion = None
+    for k in order:
+        tr = trackers[k]
+        if held[k] is not None and T_grip is not None:
+            T_pred = T_grip @ held[k]
+        elif camera_motion is not None:
+            T_pred = camera_motion @ tr.T
+        else:
+            T_pred = tr.predict()
+        scene = scene_all
+        if masks is not None:
+            scene = backproject(depth, K, config.depth_stride, masks == int(tr.name.split("_")[1]))
+        hand, rest = hand_points(tr.near(scene, T_pred), kp)
+        above = geo.transform_points(np.linalg.inv(T_pred), rest)[:, 2] > TABLE_CLEARANCE
+        T_prev = tr.T
+        if len(hand) and held[k] is None and camera_motion is not None:
+            tr.hold(T_pred)
+        elif tr.update(rest[above], T_pred) and held[k] is None and camera_motion is None:
+            camera_motion = tr.T @ np.linalg.inv(T_prev)
+        dist[k, i] = hand_object_distance(hand, kp, tr.points_cam(), tr.T)
+    # An online guess of which object the fingers hold, for the prediction only (events come later).
+    nearest = int(np.argmin(dist[:, i]))
+    for k in range(len(trackers)):
+        if k == nearest and dist[k, i] < config.hold_distance and held[k] is None and T_grip is not None:
+            held[k] = np.linalg.inv(T_grip) @ trackers[k].T
+        elif dist[k, i] > config.events.open_above or (k != nearest and dist[k, i] > dist[nearest, i]):
+            held[k] = None
+
+
+def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, plane, elapsed) -> Demo:
+    n = len(rec)
+    found = np.array([d is not None for d in detections])
+    if not found.any():
+        raise UserError(f"{rec.path}: no hand found in any of its {n} frames (detector: {config.hands}); the "
+                        "hand doing the task must be in view")
+    labels = Counter(d.handedness for d in detections if d is not None)
+    hand = labels.most_common(1)[0][0]
+    same_hand = np.array([d is not None and d.handedness == hand for d in detections])
+    lifted = np.isfinite(kp_cam[:, 0, 0])
+    tracked = np.isfinite(T_cam_objs[0, :, 0, 0]) if len(trackers) else np.zeros(n, bool)
+    keep = same_hand & lifted & tracked
+    frames = np.flatnonzero(keep)
+    if len(frames) < 10:
+        raise UserError(f"{rec.path}: a usable hand in only {len(frames)} of {n} frames (found in {found.sum()}, "
+                        f"with depth in {lifted.sum()}); extraction needs the hand in view with valid depth")
+
+    grip_cam = np.stack([gripper_from_hand(kp_cam[i])[0] for i in frames])
+    width = np.linalg.norm(kp_cam[frames, THUMB_TIP] - kp_cam[frames, INDEX_TIP], axis=1)
+    dist = dist_all[:, frames]
+    distance = np.minimum(dist.min(axis=0), FAR)
+    events = gripper_events(dist, frames, config.events)
+    if not any(e["event"] == "close" for e in events) and not config.allow_no_events:
+        raise UserError(f"{rec.path}: the hand never comes within {1000 * config.events.close_below:.0f} mm of an "
+                        f"object ({len(trackers)} tracked; closest {1000 * distance.min():.0f} mm): no grasp to learn")
+    for e in events:
+        e["object"] = trackers[e["object"]].name
+    main = next((int(e["object"].split("_")[1]) for e in events if e["event"] == "close"), 0)
+    order = [main] + [k for k in range(len(trackers)) if k != main]
+    names = [trackers[k].name for k in order]
+
+    T_cam_obj = T_cam_objs[main]
+    T_obj_grip_raw = np.linalg.inv(T_cam_obj[frames]) @ grip_cam
+    breaks = [e["frame"] for e in events]
+    T_obj_grip = smooth_poses(T_obj_grip_raw, frames, config.smoothing_window, breaks)
+    for run in runs(frames, breaks):
+        width[run] = smooth(hampel(width[run, None]), config.smoothing_window)[:, 0]
+    closed = closed_status(frames, events)
+    actions = directional_actions(T_obj_grip, frames, rec.fps, closed)
+    signals = np.column_stack([np.linalg.norm(actions[:, :3], axis=1), np.linalg.norm(actions[:, 3:6], axis=1),
+                               distance])
+    cps = frames[change_points(signals, config.segments)]
+    segments = interaction_segments(events, cps, int(frames[0]))
+
+    inv_main = np.linalg.inv(T_cam_obj)
+    others = {trackers[k].name: inv_main @ T_cam_objs[k] for k in order[1:]}
+    clouds = {"object": trackers[main].points}
+    ref = int(np.flatnonzero(tracked)[0])
+    for k in order[1:]:
+        clouds[trackers[k].name] = geo.transform_points(others[trackers[k].name][ref], trackers[k].points)
+    keypoints_px = {str(e["frame"]): np.round(detections[e["frame"]].keypoints, 1).tolist() for e in events
+                    if detections[e["frame"]] is not None}
+    meta = {"source": str(Path(rec.path).resolve()), "egoshot_version": __version__, "config": asdict(config),
+            "keypoints_px": keypoints_px, "hand": hand, "frames_found": int(found.sum()),
+            "frames_same_hand": int(same_hand.sum()),
+            "frames_lifted": int(lifted.sum()), "frames_kept": int(len(frames)), "reference_frame": ref,
+            "table_normal_cam": plane.normal.tolist(), "extract_seconds": elapsed,
+            "frames_per_second": n / elapsed if elapsed > 0 else None}
+    return Demo(fps=rec.fps, frames=frames, T_obj_gripper=T_obj_grip, width=width, closed=closed,
+                distance=distance, actions=actions, hand_visible=keep, T_cam_obj=T_cam_obj, events=events,
+                segments=segments, change_points=[int(c) for c in cps], objects=names, T_obj_other=others,
+                clouds=clouds, camera=json.loads((Path(rec.path) / "camera.json").read_text()), meta=meta)
+
+
+def write_demo(demo: Demo, rec_path: str | Path, out: str | Path, force: bool = False) -> Path:
+    """Save ``demo`` with its plots (keyframes drawn from the recording) and its LeRobot export."""
+    from egoshot.data.lerobot import export_lerobot
+    from egoshot.data.plots import write_demo_plots
+    from egoshot.visualize import draw_hand
+
+    rec = Recording(rec_path)
+    task = json.loads((Path(rec_path) / "camera.json").read_text()).get("task", "manipulation task")
+
+    def extras(folder: Path) -> None:
+        keyframes = []
+        for e in demo.events:
+            image = rec.color(e["frame"])
+            kp = demo.meta.get("keypoints_px", {}).get(str(e["frame"]))
+            if kp is not None:
+                image = draw_hand(image, np.asarray(kp))
+            keyframes.append((f"#{e['frame']} {e['event']} {e['object']}", image))
+        write_demo_plots(demo, folder / "plots", keyframes)
+        export_lerobot(demo, folder / "lerobot", task)
+
+    return demo.save(out, force=force, extras=extras)

@@ -1,0 +1,88 @@
+"""Keyframes where the gripper closes and opens, and interaction segments by change-point detection.
+
+Events: the core paper labels a keyframe where the hand-object distance falls under 5 mm.  A noisy
+distance crosses any threshold several times, so the status switches with hysteresis: it closes
+when the distance to an object falls under ``close_below`` (the gap is measured robustly, so one
+sample suffices), and opens only when the distance to that object has been over ``open_above`` (a
+wider band) for ``open_frames`` samples; the event is stamped at the first sample of that run.
+
+Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), w(t), d(t)] and
+takes t_s = the last change point before each goal frame t_g (here: every gripper event).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class EventConfig:
+    close_below: float = 0.005  # m, the core paper's threshold
+    open_above: float = 0.025  # m: hysteresis band above it (the gap's noise while pinching)
+    close_frames: int = 1  # samples under close_below that close the gripper
+    open_frames: int = 3  # samples over open_above that open it
+
+
+@dataclass
+class SegmentConfig:
+    penalty: float = 20.0  # PELT penalty on the standardised signals (BIC-like: larger = fewer changes)
+    min_size: int = 8  # samples between change points
+    model: str = "l2"
+
+
+def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfig = EventConfig()) -> list[dict]:
+    """[{"frame", "event": "close" | "open", "object": k}] from the hand's distance to each object,
+    ``distances`` (K objects, M samples): the gripper closes on the first object that comes close
+    and opens when that same object is left."""
+    events, holding, run_start, run_len = [], None, 0, 0
+    for i in range(distances.shape[1]):
+        if holding is None:
+            k = int(np.argmin(distances[:, i]))
+            switch = distances[k, i] < config.close_below
+        else:
+            k = holding
+            switch = distances[k, i] > config.open_above
+        if switch:
+            if run_len == 0:
+                run_start = i
+            run_len += 1
+            if run_len >= (config.close_frames if holding is None else config.open_frames):
+                holding = k if holding is None else None
+                events.append({"frame": int(frames[run_start]), "event": "open" if holding is None else "close",
+                               "object": k})
+                run_len = 0
+        else:
+            run_len = 0
+    return events
+
+
+def closed_status(frames: np.ndarray, events: list[dict]) -> np.ndarray:
+    """(M,) bool: closed between each close event and the next open."""
+    closed = np.zeros(len(frames), bool)
+    for e in events:
+        closed[frames >= e["frame"]] = e["event"] == "close"
+    return closed
+
+
+def change_points(signals: np.ndarray, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
+    """Sample indices where PELT (ruptures) finds S(t)'s statistics change; signals (M, D)."""
+    import ruptures
+
+    scale = np.median(np.abs(np.diff(signals, axis=0)), axis=0) * 1.4826 / np.sqrt(2)  # noise level
+    z = (signals - np.median(signals, axis=0)) / np.maximum(scale, 1e-9)
+    if len(z) < 2 * config.min_size:
+        return np.zeros(0, int)
+    bkps = ruptures.Pelt(model=config.model, min_size=config.min_size).fit(z).predict(pen=config.penalty * z.shape[1])
+    return np.array(bkps[:-1], int)  # the last "breakpoint" is the end of the signal
+
+
+def interaction_segments(events: list[dict], cps_frames: np.ndarray, first_frame: int) -> list[dict]:
+    """[{"start", "goal", "event"}]: t_s = max{tau < t_g}, or the first frame if no change point precedes."""
+    segments = []
+    for e in events:
+        before = cps_frames[cps_frames < e["frame"]]
+        segments.append({"start": int(before.max()) if len(before) else int(first_frame), "goal": e["frame"],
+                         "event": e["event"]})
+    return segments

@@ -1,0 +1,71 @@
+"""Tabletop segmentation without learned weights: fit the table plane, cluster what stands on it.
+
+Every function works on camera-frame points (metres, OpenCV axes) from one depth image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points (P, 3) of the valid depth pixels, every ``stride``-th row and column."""
+    d = depth[::stride, ::stride]
+    keep = d > 0
+    if mask is not None:
+        keep &= mask[::stride, ::stride]
+    v, u = np.nonzero(keep)
+    z = d[v, u].astype(float)
+    u, v = u * stride, v * stride
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+
+
+def to_cloud(points: np.ndarray):
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+
+
+@dataclass
+class Plane:
+    """n . p + d = 0, with the unit normal n pointing toward the camera (up, out of the table)."""
+
+    normal: np.ndarray
+    offset: float
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.normal + self.offset
+
+
+def fit_table(points: np.ndarray, threshold: float = 0.006, seed: int = 0) -> Plane | None:
+    """The dominant plane (RANSAC, open3d), or None if there is too little to fit."""
+    import open3d as o3d
+
+    if len(points) < 100:
+        return None
+    o3d.utility.random.seed(seed)
+    (a, b, c, d), inliers = to_cloud(points).segment_plane(threshold, 3, 200)
+    if len(inliers) < 0.1 * len(points):
+        return None
+    n = np.array([a, b, c])
+    scale = np.linalg.norm(n)
+    n, d = n / scale, d / scale
+    if d < 0:  # the camera (the origin) must be on the positive side
+        n, d = -n, -d
+    return Plane(n, float(d))
+
+
+def cluster_objects(points: np.ndarray, plane: Plane, min_height: float = 0.008, max_height: float = 0.5,
+                    voxel: float = 0.004, eps: float = 0.012, min_points: int = 10) -> list[np.ndarray]:
+    """Clusters (each (P, 3)) of the points standing on the table, largest first (Euclidean, DBSCAN)."""
+    h = plane.height(points)
+    above = points[(h > min_height) & (h < max_height)]
+    if len(above) < min_points:
+        return []
+    cloud = to_cloud(above).voxel_down_sample(voxel)
+    pts = np.asarray(cloud.points)
+    labels = np.asarray(cloud.cluster_dbscan(eps=eps, min_points=4))
+    clusters = [pts[labels == k] for k in range(labels.max() + 1)]
+    return sorted((c for c in clusters if len(c) >= min_points), key=len, reverse=True)

@@ -1,0 +1,106 @@
+"""egoshot extract / score-extraction on a synthetic recording, and its clear errors on bad ones."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from egoshot.cli import main
+from egoshot.data.demo import Demo
+from egoshot.evaluation.extraction import score_extraction
+from egoshot.sim.egocentric import SynthConfig, synthesize
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec") / "scale-grape"
+    synthesize(SynthConfig(task="scale-grape", seed=0), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def demo_path(rec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    assert main(["extract", str(rec), "--out", str(out), "--hands", "simulated"]) == 0
+    return out
+
+
+def test_demo_has_every_part_of_the_format(demo_path):
+    for part in ("demo.npz", "demo.json", "meta.json", "clouds/object.npy", "plots/trajectory.png",
+                 "plots/signals.png", "plots/keyframes.png", "lerobot/meta/info.json",
+                 "lerobot/data/chunk-000/file-000.parquet"):
+        assert (demo_path / part).is_file(), part
+    demo = Demo.load(demo_path)
+    R = demo.T_obj_gripper[:, :3, :3]
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-6)
+    assert np.isfinite(demo.actions).all() and demo.actions.shape == (len(demo.frames), 7)
+    assert demo.hand_visible.sum() == len(demo.frames) and len(demo.objects) == 2
+    info = json.loads((demo_path / "lerobot/meta/info.json").read_text())
+    assert info["total_frames"] == len(demo.frames) and info["egoshot"]["camera"]["width"] == 640
+
+
+def test_grasp_keyframe_and_object_relative_approach(demo_path, rec):
+    demo = Demo.load(demo_path)
+    truth = json.loads((rec / "truth/events.json").read_text())
+    grasp = truth["grasp_events"][0]["frame"]
+    first = demo.events[0]
+    assert first["event"] == "close" and abs(first["frame"] - grasp) <= 3
+    scores = score_extraction(demo_path, rec)
+    assert scores["object"] == "grape"  # the object the hand picks is the demo's interactive object
+    # Up to the grasp, the camera's motion cancels: the approach in the grape's frame is right to ~1 cm.
+    assert scores["approach_position_rmse_m"] < 0.015
+
+
+def test_existing_output_is_not_overwritten(demo_path, rec, capsys):
+    assert main(["extract", str(rec), "--out", str(demo_path), "--hands", "simulated"]) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def _short_copy(rec, dst, n=20, depth=None):
+    """The first n frames of ``rec`` (truth included), optionally with every depth frame replaced."""
+    from PIL import Image
+
+    (dst / "color").mkdir(parents=True)
+    (dst / "depth").mkdir()
+    (dst / "truth").mkdir()
+    shutil.copy(rec / "camera.json", dst)
+    for i in range(n):
+        shutil.copy(rec / f"color/{i:06d}.png", dst / "color")
+        if depth is None:
+            shutil.copy(rec / f"depth/{i:06d}.png", dst / "depth")
+        else:
+            Image.fromarray(depth).save(dst / f"depth/{i:06d}.png")
+    for name in ("world_from_camera", "hand_joints_world", "hand_visibility", "timestamps"):
+        np.save(dst / f"truth/{name}.npy", np.load(rec / f"truth/{name}.npy")[:n])
+    poses = np.load(rec / "truth/object_poses.npz")
+    np.savez(dst / "truth/object_poses.npz", **{k: poses[k][:n] for k in poses.files})
+    shutil.copy(rec / "truth/events.json", dst / "truth")
+    return dst
+
+
+def test_no_hand_ever_found_is_a_clear_error(rec, tmp_path, capsys):
+    short = _short_copy(rec, tmp_path / "short")  # MediaPipe does not see the rendered hand
+    assert main(["extract", str(short), "--out", str(tmp_path / "demo"), "--hands", "mediapipe"]) == 2
+    assert "no hand found in any of its 20 frames" in capsys.readouterr().err
+    assert not (tmp_path / "demo").exists()
+
+
+def test_no_object_on_the_table_is_a_clear_error(rec, tmp_path, capsys):
+    flat = np.full((480, 640), 700, np.uint16)  # an empty table seen square-on, 0.7 m away
+    short = _short_copy(rec, tmp_path / "flat", depth=flat)
+    assert main(["extract", str(short), "--out", str(tmp_path / "demo"), "--hands", "simulated"]) == 2
+    err = capsys.readouterr().err
+    assert "nothing but the hand stands on the table" in err and "frame" in err
+    assert not (tmp_path / "demo").exists()
+
+
+def test_empty_masks_are_a_clear_error(rec, tmp_path, capsys):
+    from PIL import Image
+
+    short = _short_copy(rec, tmp_path / "masked")
+    (short / "masks").mkdir()
+    for i in range(20):
+        Image.fromarray(np.zeros((480, 640), np.uint8)).save(short / f"masks/{i:06d}.png")
+    assert main(["extract", str(short), "--out", str(tmp_path / "demo"), "--hands", "simulated"]) == 2
+    assert "the mask marks no object" in capsys.readouterr().err
