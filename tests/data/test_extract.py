@@ -57,8 +57,8 @@ def test_existing_output_is_not_overwritten(demo_path, rec, capsys):
     assert "already exists" in capsys.readouterr().err
 
 
-def _short_copy(rec, dst, n=20, depth=None):
-    """The first n frames of ``rec`` (truth included), optionally with every depth frame replaced."""
+def _short_copy(rec, dst, n=20, depth=None, color=None):
+    """The first n frames of ``rec`` (truth included), optionally with every depth or colour frame replaced."""
     from PIL import Image
 
     (dst / "color").mkdir(parents=True)
@@ -66,7 +66,10 @@ def _short_copy(rec, dst, n=20, depth=None):
     (dst / "truth").mkdir()
     shutil.copy(rec / "camera.json", dst)
     for i in range(n):
-        shutil.copy(rec / f"color/{i:06d}.png", dst / "color")
+        if color is None:
+            shutil.copy(rec / f"color/{i:06d}.png", dst / "color")
+        else:
+            Image.fromarray(color).save(dst / f"color/{i:06d}.png")
         if depth is None:
             shutil.copy(rec / f"depth/{i:06d}.png", dst / "depth")
         else:
@@ -80,7 +83,7 @@ def _short_copy(rec, dst, n=20, depth=None):
 
 
 def test_no_hand_ever_found_is_a_clear_error(rec, tmp_path, capsys):
-    short = _short_copy(rec, tmp_path / "short")  # MediaPipe does not see the rendered hand
+    short = _short_copy(rec, tmp_path / "short", color=np.full((480, 640, 3), 128, np.uint8))  # no hand in view
     assert main(["extract", str(short), "--out", str(tmp_path / "demo"), "--hands", "mediapipe"]) == 2
     assert "no hand found in any of its 20 frames" in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()

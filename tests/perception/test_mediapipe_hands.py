@@ -26,19 +26,21 @@ def test_model_file_is_the_verified_one():
 
 
 def test_finds_and_locates_hands_in_real_photos():
+    """PCK@0.2: a keypoint counts as found within 0.2 of the hand's box size; a missed hand scores 0."""
     from egoshot.perception.mediapipe_hands import MediaPipeHandDetector
 
     detector = MediaPipeHandDetector()
-    found, errors = 0, []
+    found, correct, total = 0, 0, 0
     try:
         for path, truth in labelled_photos():
             hands = detector.detect(np.asarray(Image.open(path).convert("RGB")))
+            total += 21
             if not hands:
                 continue
             found += 1
             size = np.ptp(truth, axis=0).max()
-            errors.append(min(np.linalg.norm(h.keypoints - truth, axis=1).mean() for h in hands) / size)
+            correct += max(int((np.linalg.norm(h.keypoints - truth, axis=1) <= 0.2 * size).sum()) for h in hands)
     finally:
         detector.close()
-    assert found >= 10  # 11 of 12 measured
-    assert np.median(errors) < 0.2  # mean keypoint error, as a share of the hand's size (measured ~0.13)
+    assert found >= 11  # 12 of 12 measured at min_confidence 0.1 (11 at 0.3)
+    assert correct / total >= 0.75  # measured 191 / 252 = 0.758

@@ -74,7 +74,8 @@ def change_points(signals: np.ndarray, config: SegmentConfig = SegmentConfig()) 
     z = (signals - np.median(signals, axis=0)) / np.maximum(scale, 1e-9)
     if len(z) < 2 * config.min_size:
         return np.zeros(0, int)
-    bkps = ruptures.Pelt(model=config.model, min_size=config.min_size).fit(z).predict(pen=config.penalty * z.shape[1])
+    pelt = ruptures.Pelt(model=config.model, min_size=config.min_size, jump=1)  # jump=1: any sample, not every 5th
+    bkps = pelt.fit(z).predict(pen=config.penalty * z.shape[1])
     return np.array(bkps[:-1], int)  # the last "breakpoint" is the end of the signal
 
 

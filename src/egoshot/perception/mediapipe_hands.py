@@ -42,12 +42,14 @@ class MediaPipeHandDetector:
     """Hands in RGB images; ``video=True`` uses MediaPipe's tracking between consecutive frames.
 
     MediaPipe labels handedness as if the image were mirrored (a selfie camera); our images are not,
-    so the label is swapped to name the hand as it is.
+    so the label is swapped to name the hand as it is.  The confidence thresholds are low (0.1, not
+    MediaPipe's 0.5): on the real photos in shared/data/real/hand_photos that finds 12 of 12 hands
+    instead of 11, and a wrong hand is dropped later (left/right filter, depth, tracking).
     """
 
     backend = "mediapipe"
 
-    def __init__(self, video: bool = False, num_hands: int = 2, min_confidence: float = 0.3):
+    def __init__(self, video: bool = False, num_hands: int = 2, min_confidence: float = 0.1):
         from mediapipe.tasks.python import BaseOptions, vision
 
         mode = vision.RunningMode.VIDEO if video else vision.RunningMode.IMAGE

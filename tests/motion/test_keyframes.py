@@ -1,0 +1,76 @@
+"""Gripper events with hysteresis, the closed status, and change-point interaction segments."""
+
+import numpy as np
+import pytest
+
+from egoshot.motion.keyframes import change_points, closed_status, gripper_events, interaction_segments
+
+
+def _pinch_distances(rng):
+    """(2, 60) distances: object 1 is approached (noisy 10-20 mm), pinched from sample 20, left at 40."""
+    d1 = np.concatenate([
+        np.linspace(0.10, 0.025, 10),  # approach
+        rng.uniform(0.010, 0.020, 10) + rng.uniform(-0.003, 0.003, 10),  # hovering, never under 5 mm
+        [0.004],  # sample 20: under 5 mm -> close
+        rng.uniform(0.003, 0.020, 10),  # pinching jitter
+        [0.028, 0.030, 0.015],  # two samples over 25 mm: not enough to open
+        rng.uniform(0.003, 0.020, 6),
+        np.linspace(0.03, 0.2, 20),  # leaves from sample 40
+    ])
+    d0 = np.full_like(d1, 0.3)  # object 0 stays far
+    return np.stack([d0, d1])
+
+
+def test_gripper_closes_once_and_opens_when_the_object_is_left():
+    """Noise near the object does not close; the first sample under 5 mm closes; open at the first of 3 > 25 mm."""
+    d = _pinch_distances(np.random.default_rng(0))
+    assert d.shape == (2, 60) and d[1, 10:20].min() > 0.005
+    frames = 100 + np.arange(d.shape[1])
+    events = gripper_events(d, frames)
+    assert events == [{"frame": 120, "event": "close", "object": 1}, {"frame": 140, "event": "open", "object": 1}]
+
+
+def test_gripper_events_follow_the_held_object_only():
+    """While holding object 0, object 1 coming close neither reopens nor recloses; object 1 is then grasped."""
+    m = 30
+    d = np.full((2, m), 0.3)
+    d[0, 5:15] = 0.002  # grasp object 0
+    d[1, 8:12] = 0.001  # object 1 passes close while 0 is held: ignored
+    d[1, 20:] = 0.002  # later object 1 is grasped
+    events = gripper_events(d, np.arange(m))
+    found = [(e["frame"], e["event"], e["object"]) for e in events]
+    assert found == [(5, "close", 0), (15, "open", 0), (20, "close", 1)]
+
+
+def test_closed_status_is_true_between_close_and_open():
+    """closed_status is True from a close event up to (not including) the next open."""
+    frames = np.arange(100, 160)
+    events = [{"frame": 120, "event": "close", "object": 1}, {"frame": 140, "event": "open", "object": 1}]
+    closed = closed_status(frames, events)
+    assert np.array_equal(np.flatnonzero(closed), np.arange(20, 40))
+
+
+@pytest.mark.parametrize("at", [120, 117, 113])  # off ruptures' default 5-sample grid too
+def test_change_points_find_a_step_within_two_samples(at):
+    """PELT finds exactly one change point, within 2 samples of a clear step in one of three channels."""
+    s = np.random.default_rng(1).normal(0, 0.01, (200, 3))
+    s[at:, 1] += 0.2
+    cps = change_points(s)
+    assert len(cps) == 1 and abs(cps[0] - at) <= 2, cps
+
+
+def test_change_points_find_nothing_in_noise_or_short_signals():
+    """Pure noise has no change point, and a signal shorter than two segments is not segmented."""
+    noise = np.random.default_rng(2).normal(0, 0.01, (200, 3))
+    assert len(change_points(noise)) == 0
+    step = noise[:12].copy()
+    step[6:] += 1.0
+    assert len(change_points(step)) == 0
+
+
+def test_interaction_segments_start_at_the_last_change_point_before_the_goal():
+    """t_s is the latest change point strictly before each event's frame, else the first frame."""
+    events = [{"frame": 20, "event": "close"}, {"frame": 50, "event": "open"}, {"frame": 120, "event": "close"}]
+    segs = interaction_segments(events, np.array([30, 60, 100, 120]), first_frame=10)
+    found = [(s["start"], s["goal"], s["event"]) for s in segs]
+    assert found == [(10, 20, "close"), (30, 50, "open"), (100, 120, "close")]

@@ -1,0 +1,132 @@
+"""Table plane fit, object clustering and ICP object tracking on synthetic and real depth."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from egoshot import geometry as geo
+from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
+from egoshot.perception.tracking import MAX_STEP, ObjectTracker, object_frame
+
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "tabletop_frames"
+
+# The table seen by a camera pitched 45 degrees down, 0.5 m above it (OpenCV camera axes).
+N = np.array([0.0, -1.0, -1.0]) / np.sqrt(2)  # up, toward the camera
+E1, E2 = np.array([1.0, 0, 0]), np.array([0.0, 1.0, -1.0]) / np.sqrt(2)
+C0 = -0.5 * N - 0.1 * E2  # a table point in front of the camera
+TABLE = Plane(N, 0.5)
+
+
+def _table(rng, spacing=0.005):
+    a, b = np.meshgrid(np.arange(-0.4, 0.4, spacing), np.arange(-0.3, 0.3, spacing))
+    pts = C0 + a.reshape(-1, 1) * E1 + b.reshape(-1, 1) * E2
+    return pts + rng.normal(0, 0.001, pts.shape)
+
+
+def _box(rng, size, at=(0.0, 0.0), spacing=0.003, bottom=False):
+    """Surface points of a box of ``size`` (along E1, E2, N) standing on the table at ``at`` (E1, E2)."""
+    sx, sy, sz = size
+    faces = []
+    for axis, extent in enumerate(size):
+        other = [i for i in range(3) if i != axis]
+        u, v = np.meshgrid(*(np.arange(0, size[i] + 1e-9, spacing) for i in other))
+        for side in ((0.0, extent) if (axis != 2 or bottom) else (extent,)):
+            f = np.zeros((u.size, 3))
+            f[:, other[0]], f[:, other[1]], f[:, axis] = u.ravel(), v.ravel(), side
+            faces.append(f)
+    local = np.concatenate(faces) - [sx / 2, sy / 2, 0]
+    pts = C0 + (local[:, :1] + at[0]) * E1 + (local[:, 1:2] + at[1]) * E2 + local[:, 2:] * N
+    return pts + rng.normal(0, 0.0005, pts.shape)
+
+
+def test_fit_table_and_one_box():
+    """The plane's normal is within 2 deg and its offset within 5 mm; one cluster with the box's size."""
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([_table(rng), _box(rng, (0.06, 0.04, 0.10))])
+    plane = fit_table(pts)
+    assert np.degrees(np.arccos(np.clip(plane.normal @ N, -1, 1))) < 2 and abs(plane.offset - 0.5) < 0.005
+    clusters = cluster_objects(pts, plane)
+    assert len(clusters) == 1
+    rel = clusters[0] - C0
+    extent = np.ptp(np.stack([rel @ E1, rel @ E2, rel @ N], axis=1), axis=0)
+    assert np.allclose(extent, [0.06, 0.04, 0.10 - 0.008], atol=0.01)  # min_height trims the bottom 8 mm
+
+
+def test_two_boxes_give_two_clusters_largest_first():
+    """Two boxes 0.4 m apart are two clusters, the bigger box first."""
+    rng = np.random.default_rng(1)
+    pts = np.concatenate([_table(rng), _box(rng, (0.04, 0.04, 0.05), at=(-0.2, 0.0)),
+                          _box(rng, (0.08, 0.08, 0.12), at=(0.2, 0.05))])
+    clusters = cluster_objects(pts, fit_table(pts))
+    assert len(clusters) == 2 and len(clusters[0]) > len(clusters[1])
+    assert (clusters[0].mean(axis=0) - C0) @ E1 > 0.15 and (clusters[1].mean(axis=0) - C0) @ E1 < -0.15
+
+
+def test_fit_table_needs_enough_points():
+    """Too few points, or no plane holding 10% of them, gives None."""
+    rng = np.random.default_rng(2)
+    assert fit_table(_table(rng)[:50]) is None
+    assert fit_table(rng.uniform(-1, 1, (2000, 3))) is None
+
+
+@pytest.fixture()
+def tracked_box():
+    rng = np.random.default_rng(3)
+    cloud = _box(rng, (0.10, 0.06, 0.15), spacing=0.002, bottom=True)
+    T0 = object_frame(cloud, TABLE)
+    assert np.allclose(T0[:3, 2], N) and abs(TABLE.height(T0[None, :3, 3])[0]) < 1e-9
+    return cloud, T0, ObjectTracker("box", cloud, T0)
+
+
+def _move(cloud, T0, dp, angle_deg, axis=(0.3, -0.5, 0.8)):
+    """The cloud moved by a rigid motion about the object's origin, and the true new pose."""
+    D = np.eye(4)
+    D[:3, :3] = Rotation.from_rotvec(np.radians(angle_deg) * np.asarray(axis) / np.linalg.norm(axis)).as_matrix()
+    D[:3, 3] = T0[:3, 3] - D[:3, :3] @ T0[:3, 3] + np.asarray(dp)
+    return cloud @ D[:3, :3].T + D[:3, 3], D @ T0
+
+
+def test_tracker_follows_a_small_rigid_motion(tracked_box):
+    """ICP recovers a 1 cm / 2 deg motion within 2 mm and 0.5 deg."""
+    cloud, T0, tracker = tracked_box
+    moved, T_true = _move(cloud, T0, [0.006, -0.005, 0.006], 2.0)
+    assert tracker.update(moved)
+    assert np.linalg.norm(tracker.T[:3, 3] - T_true[:3, 3]) < 0.002
+    assert np.degrees(geo.rotation_distance(tracker.T[:3, :3], T_true[:3, :3])) < 0.5
+
+
+def test_tracker_rejects_a_step_over_max_step(tracked_box):
+    """A well-fitting jump over MAX_STEP is refused (pose stays the prediction); one just under it is taken."""
+    cloud, T0, tracker = tracked_box
+    moved, _ = _move(cloud, T0, [MAX_STEP[0] + 0.005, 0.0, 0.0], 0.0)
+    assert not tracker.update(moved)
+    assert tracker.fitness > 0.9 and np.allclose(tracker.T, T0)  # refused for the step, not the fit
+    assert tracker.update(_move(cloud, T0, [MAX_STEP[0] - 0.005, 0.0, 0.0], 0.0)[0])
+    assert not tracker.update(moved[:10])  # too few points near the object
+
+
+def test_real_tum_frame_table_and_objects():
+    """Real TUM fr3 desk: the desk-top plane is parallel to the floor, 0.5-0.85 m above it, with objects on it."""
+    if not (REAL / "TUM_depth.png").exists():
+        pytest.skip("real tabletop frames not available")
+    from PIL import Image
+
+    depth = np.asarray(Image.open(REAL / "TUM_depth.png")).astype(float) / 5000.0  # SOURCE.txt: 5000 per metre
+    K = np.array([[535.4, 0, 320.1], [0, 539.2, 247.6], [0, 0, 1]])  # fr3 intrinsics (SOURCE.txt)
+    floor = fit_table(backproject(depth, K, stride=4), threshold=0.02)  # 2.4 m away: Kinect noise ~1-2 cm
+    desk = np.zeros(depth.shape, bool)
+    desk[170:260, 20:630] = True  # the image rows of the desk top
+    pts = backproject(depth, K, stride=2, mask=desk)
+    plane = fit_table(pts)
+    assert floor is not None and plane is not None
+    assert np.degrees(np.arccos(plane.normal @ floor.normal)) < 5
+    assert 0.5 < floor.offset - plane.offset < 0.85
+    assert np.mean(np.abs(plane.height(pts)) < 0.006) > 0.25
+    # At ~2 m the depth comes in ~1 cm layers, so cluster with a coarser voxel and eps than at arm's length.
+    clusters = cluster_objects(pts, plane, min_height=0.02, voxel=0.01, eps=0.03)
+    assert len(clusters) >= 3
+    dice = np.array([-0.656, -0.106, 2.065])  # the yellow foam dice, pixel (150, 220)
+    near = [c for c in clusters if np.linalg.norm(c.mean(axis=0) - dice) < 0.05]
+    assert len(near) == 1 and 0.08 < np.ptp(near[0], axis=0).max() < 0.3
