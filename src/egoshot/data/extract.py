@@ -39,9 +39,10 @@ from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points,
 from egoshot.motion.trajectory import directional_actions, hampel, runs, smooth, smooth_poses
 from egoshot.perception.lifting import lift_hand
 from egoshot.perception.segmentation import backproject, cluster_objects, fit_table
-from egoshot.perception.tracking import ObjectTracker, object_frame
+from egoshot.perception.tracking import ObjectTracker, SceneOdometry, object_frame
 from egoshot.recording.reader import Recording
 
+MAX_RANGE = 1.5  # m: depth beyond this is the room, not the task
 FAR = 0.15  # m: distances are capped here (no hand near the object counts as this far)
 TABLE_CLEARANCE = 0.008  # m: points this low in an object's frame are the table it stands on
 ON_MODEL = 0.003  # m: a scene point this close to an object's model is the object
@@ -150,7 +151,7 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
     trackers: list[ObjectTracker] = []
     T_cam_objs = np.full((0, n, 4, 4), np.nan)
     dist = np.full((0, n), np.inf)  # per object and frame: the hand's distance to it
-    held: list = []  # per object: T_gripper_obj while the fingers hold it
+    state = None
     plane = None
     use_masks = (rec.path / "masks").is_dir()
     for i in tqdm(range(n), desc="extract", unit="frame", disable=None if progress is None else not progress):
@@ -163,18 +164,16 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                 kp_cam[i] = kp
         kp = kp_cam[i] if np.isfinite(kp_cam[i, 0, 0]) else None
         masks = _read_masks(rec, i) if use_masks else None
-        if not trackers:
+        if state is None:
             if kp is None:
                 continue
             plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
             trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
+            state = _Tracking(trackers, SceneOdometry(hand_points(_scene(depth, K, config), kp)[1], plane.normal))
             T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
             dist = np.full((len(trackers), n), np.inf)
-            held = [None] * len(trackers)
-            for k, tr in enumerate(trackers):
-                T_cam_objs[k, i] = tr.T
-            continue
-        _track(trackers, held, depth, K, kp, masks, config, i, dist)
+        elif not state.step(depth, K, kp, masks, config, i, dist):
+            continue  # the camera's pose is lost in this frame: no object poses
         for k, tr in enumerate(trackers):
             T_cam_objs[k, i] = tr.T
     elapsed = time.perf_counter() - t_start
@@ -205,44 +204,58 @@ def _segment_objects(rec, i, depth, K, kp, masks, config) -> tuple:
     return plane, [(f"object_{k}", c) for k, c in enumerate(objects)]
 
 
-def _track(trackers, held, depth, K, kp, masks, config, i, dist) -> None:
-    """Move every tracker to frame i and measure the hand's distance to each object.
+def _scene(depth: np.ndarray, K: np.ndarray, config: ExtractConfig) -> np.ndarray:
+    """The frame's points within reach of the person (farther is the room, not the task)."""
+    pts = backproject(depth, K, config.depth_stride)
+    return pts[pts[:, 2] < MAX_RANGE]
 
-    An object the hand is away from is tracked by ICP, the largest first: its motion is the camera's
-    and predicts the others'.  An object the hand is at keeps that prediction (the fingers would pull
-    ICP away), unless the hand holds it: then it is predicted to move with the hand, and ICP corrects
-    it where enough of it is still seen.
+
+class _Tracking:
+    """The objects' poses frame after frame.
+
+    The camera's motion comes from the static scene (``SceneOdometry``).  An object stays where it is
+    in the first camera's frame (the world) unless the fingers hold it and it is portable: then it
+    moves with the hand.  Where the hand is away from an object, ICP corrects its pose a little (it
+    may have been moved unseen).
     """
-    T_grip = gripper_from_hand(kp)[0] if kp is not None else None
-    scene_all = backproject(depth, K, config.depth_stride)
-    order = sorted(range(len(trackers)), key=lambda k: (held[k] is not None, -len(trackers[k].points)))
-    camera_motion = None
-    for k in order:
-        tr = trackers[k]
-        if held[k] is not None and T_grip is not None:
-            T_pred = T_grip @ held[k]
-        elif camera_motion is not None:
-            T_pred = camera_motion @ tr.T
-        else:
-            T_pred = tr.predict()
-        scene = scene_all
-        if masks is not None:
-            scene = backproject(depth, K, config.depth_stride, masks == int(tr.name.split("_")[1]))
-        hand, rest = hand_points(tr.near(scene, T_pred), kp)
-        above = geo.transform_points(np.linalg.inv(T_pred), rest)[:, 2] > TABLE_CLEARANCE
-        T_prev = tr.T
-        if len(hand) and held[k] is None and camera_motion is not None:
-            tr.hold(T_pred)
-        elif tr.update(rest[above], T_pred) and held[k] is None and camera_motion is None:
-            camera_motion = tr.T @ np.linalg.inv(T_prev)
-        dist[k, i] = hand_object_distance(hand, kp, tr.points_cam(), tr.T)
-    # An online guess of which object the fingers hold, for the prediction only (events come later).
-    nearest = int(np.argmin(dist[:, i]))
-    for k in range(len(trackers)):
-        if k == nearest and dist[k, i] < config.hold_distance and held[k] is None and T_grip is not None:
-            held[k] = np.linalg.inv(T_grip) @ trackers[k].T
-        elif dist[k, i] > config.events.open_above or (k != nearest and dist[k, i] > dist[nearest, i]):
-            held[k] = None
+
+    def __init__(self, trackers: list[ObjectTracker], odometry: SceneOdometry):
+        self.trackers, self.odometry = trackers, odometry
+        self.T_ref_obj = [tr.T.copy() for tr in trackers]  # in the first camera's frame
+        self.held: list[np.ndarray | None] = [None] * len(trackers)  # T_gripper_obj while held
+
+    def step(self, depth, K, kp, masks, config, i, dist) -> bool:
+        """Frame i; False if the camera's pose cannot be found in it."""
+        scene = _scene(depth, K, config)
+        hand, rest = hand_points(scene, kp)
+        T_cam_ref = self.odometry.update(rest)
+        if T_cam_ref is None:
+            return False
+        T_grip = gripper_from_hand(kp)[0] if kp is not None else None
+        for k, tr in enumerate(self.trackers):
+            if self.held[k] is not None and T_grip is not None:
+                self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_grip @ self.held[k]
+            T = T_cam_ref @ self.T_ref_obj[k]
+            near_hand = tr.near(hand, T)
+            if self.held[k] is None and not len(near_hand):
+                points = rest if masks is None else backproject(depth, K, config.depth_stride,
+                                                                masks == int(tr.name.split("_")[1]))
+                near = tr.near(points, T)
+                near = near[geo.transform_points(np.linalg.inv(T), near)[:, 2] > TABLE_CLEARANCE]
+                if tr.update(near, T):
+                    self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ tr.T
+            tr.hold(T_cam_ref @ self.T_ref_obj[k])
+            dist[k, i] = hand_object_distance(near_hand, kp, tr.points_cam(), tr.T)
+        if T_grip is None:
+            return True  # holding is judged only where the hand is seen
+        # An online guess of what the fingers hold, for the prediction only (the events come later).
+        nearest = int(np.argmin(dist[:, i]))
+        for k, tr in enumerate(self.trackers):
+            if k == nearest and dist[k, i] < config.hold_distance and self.held[k] is None and tr.portable:
+                self.held[k] = np.linalg.inv(T_grip) @ tr.T
+            elif dist[k, i] > config.events.open_above:
+                self.held[k] = None
+        return True
 
 
 def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, plane, elapsed) -> Demo:

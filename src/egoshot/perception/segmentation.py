@@ -68,4 +68,6 @@ def cluster_objects(points: np.ndarray, plane: Plane, min_height: float = 0.008,
     pts = np.asarray(cloud.points)
     labels = np.asarray(cloud.cluster_dbscan(eps=eps, min_points=4))
     clusters = [pts[labels == k] for k in range(labels.max() + 1)]
-    return sorted((c for c in clusters if len(c) >= min_points), key=len, reverse=True)
+    # A small flat cluster is a mark or a seam on the table, not an object.
+    return sorted((c for c in clusters if len(c) >= min_points and (len(c) >= 100 or np.ptp(plane.height(c)) > 0.004)),
+                  key=len, reverse=True)
