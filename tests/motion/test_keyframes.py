@@ -54,7 +54,7 @@ def test_closed_status_is_true_between_close_and_open():
 def test_change_points_find_a_step_within_two_samples(at):
     """PELT finds exactly one change point, within 2 samples of a clear step in one of three channels."""
     s = np.random.default_rng(1).normal(0, 0.01, (200, 3))
-    s[at:, 1] += 0.2
+    s[at:, 1] += 1.0  # the angular speed jumps by 1 rad/s
     cps = change_points(s)
     assert len(cps) == 1 and abs(cps[0] - at) <= 2, cps
 

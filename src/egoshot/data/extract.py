@@ -44,6 +44,7 @@ from egoshot.recording.reader import Recording
 
 MAX_RANGE = 1.5  # m: depth beyond this is the room, not the task
 FAR = 0.15  # m: distances are capped here (no hand near the object counts as this far)
+FINGER_RADIUS = 0.008  # m: a fingertip keypoint is the joint centre, this far inside the skin
 TABLE_CLEARANCE = 0.008  # m: points this low in an object's frame are the table it stands on
 ON_MODEL = 0.003  # m: a scene point this close to an object's model is the object
 HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or bones are the hand
@@ -105,7 +106,7 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.
     for a, b in ((THUMB_TIP - 1, THUMB_TIP), (INDEX_TIP - 1, INDEX_TIP)):
         tip = hand[_segment_distance(hand, kp[a], kp[b])[:, 0] < HAND_CLEARANCE]
         d = tree.query(tip)[0] if len(tip) else np.zeros(0)
-        d = np.sort(d[d > ON_MODEL])
+        d = np.sort(d[d > ON_MODEL]) - ON_MODEL  # the gap beyond the model's own thickness
         gaps.append(float(d[min(2, len(d) - 1)]) if len(d) else np.inf)
     return max(gaps)
 
@@ -253,7 +254,7 @@ class _Tracking:
         for k, tr in enumerate(self.trackers):
             if k == nearest and dist[k, i] < config.hold_distance and self.held[k] is None and tr.portable:
                 self.held[k] = np.linalg.inv(T_grip) @ tr.T
-            elif dist[k, i] > config.events.open_above:
+            elif np.isfinite(dist[k, i]) and dist[k, i] > config.events.open_above:
                 self.held[k] = None
         return True
 
@@ -298,7 +299,7 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     closed = closed_status(frames, events)
     actions = directional_actions(T_obj_grip, frames, rec.fps, closed)
     signals = np.column_stack([np.linalg.norm(actions[:, :3], axis=1), np.linalg.norm(actions[:, 3:6], axis=1),
-                               distance])
+                               _tip_distance(T_obj_grip, width, trackers, order, T_cam_objs, frames)])
     cps = frames[change_points(signals, config.segments)]
     segments = interaction_segments(events, cps, int(frames[0]))
 
@@ -320,6 +321,21 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
                 distance=distance, actions=actions, hand_visible=keep, T_cam_obj=T_cam_obj, events=events,
                 segments=segments, change_points=[int(c) for c in cps], objects=names, T_obj_other=others,
                 clouds=clouds, camera=json.loads((Path(rec.path) / "camera.json").read_text()), meta=meta)
+
+
+def _tip_distance(T_obj_grip, width, trackers, order, T_cam_objs, frames) -> np.ndarray:
+    """The smoothed fingertips' distance to the nearest object's model (m, capped): PELT's d(t).
+    (Events use the fingertips' observed surface instead, which is exact at contact but noisier.)"""
+    y = T_obj_grip[:, :3, 1]
+    tips = T_obj_grip[:, None, :3, 3] + np.stack([-0.5, 0.5])[None, :, None] * width[:, None, None] * y[:, None]
+    out = np.full(len(frames), FAR)
+    T_cam_main = T_cam_objs[order[0], frames]
+    for k in order:
+        T_k_main = np.linalg.inv(T_cam_objs[k, frames]) @ T_cam_main
+        local = np.einsum("mij,mtj->mti", T_k_main[:, :3, :3], tips) + T_k_main[:, None, :3, 3]
+        d = cKDTree(trackers[k].points).query(local.reshape(-1, 3))[0].reshape(-1, 2).max(axis=1) - FINGER_RADIUS
+        out = np.minimum(out, d)
+    return out
 
 
 def write_demo(demo: Demo, rec_path: str | Path, out: str | Path, force: bool = False) -> Path:

@@ -19,12 +19,12 @@ from scipy.spatial import cKDTree
 
 from egoshot import geometry as geo
 from egoshot.data.demo import Demo
+from egoshot.data.extract import FAR, FINGER_RADIUS
 from egoshot.errors import UserError
 from egoshot.motion.gripper import INDEX_TIP, THUMB_TIP, gripper_from_hand
 from egoshot.motion.keyframes import SegmentConfig, change_points, interaction_segments
 from egoshot.motion.trajectory import directional_actions
 
-FINGER_RADIUS = 0.008  # m: a fingertip keypoint is the joint centre, this far inside the skin
 TRUE_EVENT = {"grasp": "close", "release": "open"}
 
 
@@ -107,4 +107,4 @@ def _true_distance(demo, f, T_wc, joints, true_poses, ref) -> np.ndarray:
         tips = np.einsum("mij,mtj->mti", T_ow[:, :3, :3], joints[f][:, [THUMB_TIP, INDEX_TIP]]) + T_ow[:, None, :3, 3]
         d = tree.query(tips.reshape(-1, 3))[0].reshape(-1, 2).max(axis=1) - FINGER_RADIUS
         out = np.minimum(out, d)
-    return out
+    return np.minimum(out, FAR)

@@ -4,7 +4,8 @@ Events: the core paper labels a keyframe where the hand-object distance falls un
 distance crosses any threshold several times, so the status switches with hysteresis: it closes
 when the distance to an object falls under ``close_below`` (the gap is measured robustly, so one
 sample suffices), and opens only when the distance to that object has been over ``open_above`` (a
-wider band) for ``open_frames`` samples; the event is stamped at the first sample of that run.
+wider band) for ``open_frames`` samples (where the fingertips are not seen at all, the distance is
+infinite and counts for nothing); the event is stamped at the first sample of that run.
 
 Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), w(t), d(t)] and
 takes t_s = the last change point before each goal frame t_g (here: every gripper event).
@@ -27,7 +28,10 @@ class EventConfig:
 
 @dataclass
 class SegmentConfig:
-    penalty: float = 20.0  # PELT penalty on the standardised signals (BIC-like: larger = fewer changes)
+    # Each signal in units of a typical change: hand speed (m/s), angular speed (rad/s), distance (m).
+    # Fixed physical scales, not the data's noise, so that clean and noisy signals segment alike.
+    scales: tuple[float, float, float] = (0.05, 0.5, 0.02)
+    penalty: float = 3.0  # PELT penalty per signal, in those units squared (larger = fewer changes)
     min_size: int = 8  # samples between change points
     model: str = "l2"
 
@@ -38,6 +42,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     and opens when that same object is left."""
     events, holding, run_start, run_len = [], None, 0, 0
     for i in range(distances.shape[1]):
+        if holding is not None and not np.isfinite(distances[holding, i]):
+            continue  # the fingertips are not seen: no evidence either way
         if holding is None:
             k = int(np.argmin(distances[:, i]))
             switch = distances[k, i] < config.close_below
@@ -70,8 +76,8 @@ def change_points(signals: np.ndarray, config: SegmentConfig = SegmentConfig()) 
     """Sample indices where PELT (ruptures) finds S(t)'s statistics change; signals (M, D)."""
     import ruptures
 
-    scale = np.median(np.abs(np.diff(signals, axis=0)), axis=0) * 1.4826 / np.sqrt(2)  # noise level
-    z = (signals - np.median(signals, axis=0)) / np.maximum(scale, 1e-9)
+    noise = np.median(np.abs(np.diff(signals, axis=0)), axis=0) * 1.4826 / np.sqrt(2)
+    z = signals / np.maximum(np.asarray(config.scales), 3 * noise)  # noisier signals need larger changes
     if len(z) < 2 * config.min_size:
         return np.zeros(0, int)
     pelt = ruptures.Pelt(model=config.model, min_size=config.min_size, jump=1)  # jump=1: any sample, not every 5th
