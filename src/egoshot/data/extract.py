@@ -8,12 +8,13 @@ The steps (core paper sec. 4.1; interaction-centric paper sec. III-A..C):
    and index tips.
 2. Objects: at the first frame with a hand, the table plane is fitted and what stands on it is
    clustered (or the recording's masks/ give the objects); the cluster that holds the hand is the
-   hand.  Each object is tracked by ICP, predicted by the camera's motion (from the largest free
-   object) or, while the fingers hold it, by the hand's.
+   hand.  The camera's motion comes from the static scene (robust ICP against keyframes); objects
+   stay put in that world unless a portable one is held (then it moves with the hand), and get small
+   ICP corrections where the hand is away from them.
 3. Object-relative motion: T_obj_gripper = T_cam_obj^-1 T_cam_gripper per frame, so the camera's
    motion cancels; it is smoothed without lag (centred filters, never across an event).
-4. Keyframes from the fingertips' distance to the objects (<5 mm, with hysteresis), segments by PELT,
-   directional actions.
+4. Keyframes where the observed surface of the thumb and index tips comes within 5 mm of an
+   object (with hysteresis), segments by PELT on [v, w, d], directional actions.
 
 Nothing is written unless every step succeeds.
 """
@@ -105,9 +106,12 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.
     gaps = []
     for a, b in ((THUMB_TIP - 1, THUMB_TIP), (INDEX_TIP - 1, INDEX_TIP)):
         tip = hand[_segment_distance(hand, kp[a], kp[b])[:, 0] < HAND_CLEARANCE]
-        d = tree.query(tip)[0] if len(tip) else np.zeros(0)
+        if not len(tip):
+            gaps.append(np.inf)  # this fingertip is not seen
+            continue
+        d = tree.query(tip)[0]
         d = np.sort(d[d > ON_MODEL]) - ON_MODEL  # the gap beyond the model's own thickness
-        gaps.append(float(d[min(2, len(d) - 1)]) if len(d) else np.inf)
+        gaps.append(float(d[min(2, len(d) - 1)]) if len(d) else 0.0)  # all of it on the object: touching
     return max(gaps)
 
 
@@ -284,9 +288,9 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     if not any(e["event"] == "close" for e in events) and not config.allow_no_events:
         raise UserError(f"{rec.path}: the hand never comes within {1000 * config.events.close_below:.0f} mm of an "
                         f"object ({len(trackers)} tracked; closest {1000 * distance.min():.0f} mm): no grasp to learn")
+    main = next((e["object"] for e in events if e["event"] == "close"), 0)  # the first object grasped
     for e in events:
         e["object"] = trackers[e["object"]].name
-    main = next((int(e["object"].split("_")[1]) for e in events if e["event"] == "close"), 0)
     order = [main] + [k for k in range(len(trackers)) if k != main]
     names = [trackers[k].name for k in order]
 
