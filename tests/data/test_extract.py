@@ -107,3 +107,23 @@ def test_empty_masks_are_a_clear_error(rec, tmp_path, capsys):
         Image.fromarray(np.zeros((480, 640), np.uint8)).save(short / f"masks/{i:06d}.png")
     assert main(["extract", str(short), "--out", str(tmp_path / "demo"), "--hands", "simulated"]) == 2
     assert "the mask marks no object" in capsys.readouterr().err
+
+
+def test_a_real_clip_without_a_hand_is_refused_clearly(tmp_path, capsys):
+    """The real 7-Scenes clip (a moving Kinect, no hand in it): MediaPipe finds no hand, extract says so."""
+    from pathlib import Path
+
+    clip = Path(__file__).resolve().parents[2].parent / "shared/data/real/moving_camera_7scenes/data/rgbd-frames"
+    if not clip.is_dir():
+        pytest.skip(f"real test data not found at {clip}")
+    rec = tmp_path / "kitchen"
+    (rec / "color").mkdir(parents=True)
+    (rec / "depth").mkdir()
+    for i, f in enumerate(sorted(clip.glob("frame-*.color.png"))):
+        (rec / "color" / f"{i:06d}.png").symlink_to(f)
+        (rec / "depth" / f"{i:06d}.png").symlink_to(Path(str(f).replace(".color.png", ".depth.png")))
+    (rec / "camera.json").write_text(json.dumps({"width": 640, "height": 480, "fps": 30, "depth_scale": 0.001,
+                                                 "color": {"fx": 585.0, "fy": 585.0, "cx": 320.0, "cy": 240.0}}))
+    assert main(["extract", str(rec), "--out", str(tmp_path / "demo")]) == 2
+    assert "no hand found in any of its 50 frames (detector: mediapipe)" in capsys.readouterr().err
+    assert not (tmp_path / "demo").exists()

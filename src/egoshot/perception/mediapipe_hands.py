@@ -42,15 +42,19 @@ class MediaPipeHandDetector:
     """Hands in RGB images; ``video=True`` uses MediaPipe's tracking between consecutive frames.
 
     MediaPipe labels handedness as if the image were mirrored (a selfie camera); our images are not,
-    so the label is swapped to name the hand as it is.  The confidence thresholds are low (0.1, not
-    MediaPipe's 0.5): on the real photos in shared/data/real/hand_photos that finds 12 of 12 hands
-    instead of 11, and a wrong hand is dropped later (left/right filter, depth, tracking).
+    so the label is swapped to name the hand as it is.  On photos the confidence thresholds are low
+    (0.1): on the real photos in shared/data/real/hand_photos that finds 12 of 12 hands instead of
+    11.  In video mode they are MediaPipe's 0.5: at 0.1 it "finds" hands in 3 of the 50 frames of
+    the real hand-free 7-Scenes clip, and tracking makes up for a missed frame.
     """
 
     backend = "mediapipe"
 
-    def __init__(self, video: bool = False, num_hands: int = 2, min_confidence: float = 0.1):
+    def __init__(self, video: bool = False, num_hands: int = 2, min_confidence: float | None = None):
         from mediapipe.tasks.python import BaseOptions, vision
+
+        if min_confidence is None:
+            min_confidence = 0.5 if video else 0.1
 
         mode = vision.RunningMode.VIDEO if video else vision.RunningMode.IMAGE
         options = vision.HandLandmarkerOptions(
