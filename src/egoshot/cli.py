@@ -120,13 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_extract(args) -> int:
-    from pathlib import Path
-
     from egoshot.data.extract import ExtractConfig, extract, write_demo
+    from egoshot.io import check_output_path
 
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise UserError(f"{out} already exists: choose another --out or pass --force to replace it")
+    out = check_output_path(args.out, force=args.force)  # before the work, not after it
     demo = extract(args.recording, ExtractConfig(hands=args.hands, seed=args.seed))
     write_demo(demo, args.recording, out, force=args.force)
     summary = {"demo": str(out), "frames": demo.n_frames, "samples": len(demo.frames), "hand": demo.meta["hand"],

@@ -14,15 +14,13 @@ A demo is one folder::
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from egoshot.errors import UserError
+from egoshot.io import atomic_folder
 
 ARRAYS = ("frames", "T_obj_gripper", "width", "closed", "distance", "actions", "hand_visible", "T_cam_obj")
 
@@ -59,24 +57,11 @@ class Demo:
         """(M,) seconds from the recording's first frame."""
         return self.frames / self.fps
 
-    def save(self, out: str | Path, force: bool = False, extras=None) -> Path:
-        """Write the demo atomically: built in a hidden folder beside ``out`` (``extras(folder)`` may add
-        to it, e.g. plots), then renamed onto it."""
-        out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-        try:
+    def save(self, out: str | Path, force: bool = False) -> Path:
+        """Write the demo atomically: built in a hidden folder beside ``out``, then renamed onto it."""
+        with atomic_folder(out, force) as tmp:
             self.write_into(tmp)
-            if extras is not None:
-                extras(tmp)
-            if out.exists():
-                if not force:
-                    raise UserError(f"{out} already exists: choose another --out or pass --force")
-                shutil.rmtree(out)
-            os.replace(tmp, out)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-        return out
+        return Path(out)
 
     def write_into(self, folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)

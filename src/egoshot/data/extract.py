@@ -34,6 +34,7 @@ from egoshot import __version__
 from egoshot import geometry as geo
 from egoshot.data.demo import Demo
 from egoshot.errors import UserError
+from egoshot.io import atomic_folder
 from egoshot.motion.gripper import INDEX_TIP, THUMB_TIP, gripper_from_hand
 from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, closed_status, gripper_events,
                                       interaction_segments)
@@ -350,8 +351,8 @@ def write_demo(demo: Demo, rec_path: str | Path, out: str | Path, force: bool = 
 
     rec = Recording(rec_path)
     task = json.loads((Path(rec_path) / "camera.json").read_text()).get("task", "manipulation task")
-
-    def extras(folder: Path) -> None:
+    with atomic_folder(out, force) as folder:
+        demo.write_into(folder)
         keyframes = []
         for e in demo.events:
             image = rec.color(e["frame"])
@@ -361,5 +362,4 @@ def write_demo(demo: Demo, rec_path: str | Path, out: str | Path, force: bool = 
             keyframes.append((f"#{e['frame']} {e['event']} {e['object']}", image))
         write_demo_plots(demo, folder / "plots", keyframes)
         export_lerobot(demo, folder / "lerobot", task)
-
-    return demo.save(out, force=force, extras=extras)
+    return Path(out)

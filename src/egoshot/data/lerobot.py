@@ -13,9 +13,6 @@ Written with pyarrow only (no ``lerobot``, ``datasets`` or ``pandas``), followin
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +21,7 @@ import pyarrow.parquet as pq
 
 from egoshot.data.demo import Demo
 from egoshot.errors import UserError
+from egoshot.io import atomic_folder
 from egoshot.geometry import rot6d_from_matrix
 
 CODEBASE_VERSION = "v3.0"
@@ -42,20 +40,11 @@ ACTION_NAMES = ["vx", "vy", "vz", "wx", "wy", "wz", "gripper"]
 def export_lerobot(demo: Demo, out: str | Path, task: str, force: bool = False) -> Path:
     """Write ``demo`` as a one-episode LeRobotDataset at ``out``: built beside it, then renamed onto it."""
     out = Path(out)
-    if out.exists() and not force:
-        raise UserError(f"{out} already exists: choose another --out or pass --force")
     if len(demo.frames) == 0:
         raise UserError("the demo has no trajectory samples (the hand was never seen): nothing to export")
     columns = _frame_columns(demo)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_folder(out, force) as tmp:
         _write(tmp, demo, columns, task)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

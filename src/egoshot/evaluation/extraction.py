@@ -67,8 +67,7 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
     # Segments: PELT on the true signals, with the demo's settings, against the demo's segments.
     seg_config = SegmentConfig(**demo.meta.get("config", {}).get("segments", {}))
     true_dist = _true_distance(demo, f, T_wc, joints, true_poses, ref)
-    T_true = G_true
-    act = directional_actions(T_true, f, demo.fps, np.zeros(len(f)))
+    act = directional_actions(G_true, f, demo.fps, np.zeros(len(f)))
     signals = np.column_stack([np.linalg.norm(act[:, :3], axis=1), np.linalg.norm(act[:, 3:6], axis=1), true_dist])
     true_segments = interaction_segments(true_events, f[change_points(signals, seg_config)], int(f[0]))
     seg_err = [abs(a["start"] - b["start"]) for a, b in zip(demo.segments, true_segments)] if kinds else []

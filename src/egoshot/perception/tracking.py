@@ -52,15 +52,11 @@ class ObjectTracker:
         step = max(1, len(self.points) // ICP_POINTS)
         self._icp_source = to_cloud(self.points[::step])
         self.voxel = voxel
-        self._velocity = np.eye(4)
         self.fitness = 1.0
 
     def points_cam(self, T: np.ndarray | None = None) -> np.ndarray:
         T = self.T if T is None else T
         return self.points @ T[:3, :3].T + T[:3, 3]
-
-    def predict(self) -> np.ndarray:
-        return self._velocity @ self.T
 
     def near(self, scene: np.ndarray, T: np.ndarray, margin: float = 0.03) -> np.ndarray:
         """The scene points within the object's bounding sphere (plus ``margin``) at pose T."""
@@ -68,7 +64,6 @@ class ObjectTracker:
 
     def hold(self, T: np.ndarray) -> None:
         """Take the pose T without measuring it (the object is hidden or being touched)."""
-        self._velocity = T @ np.linalg.inv(self.T)
         self.T = T
 
     def update(self, near: np.ndarray, T_pred: np.ndarray | None = None, min_fitness: float = 0.4) -> bool:
@@ -76,7 +71,7 @@ class ObjectTracker:
         pose becomes the prediction) if too few points or too poor a fit."""
         import open3d as o3d
 
-        T_pred = self.predict() if T_pred is None else T_pred
+        T_pred = self.T if T_pred is None else T_pred
         ok = False
         T_new = T_pred
         if len(near) >= 0.2 * len(self.points):
@@ -96,7 +91,6 @@ class ObjectTracker:
                 ok, T_new = True, np.array(T_try)
         else:
             self.fitness = 0.0
-        self._velocity = T_new @ np.linalg.inv(self.T) if ok else np.eye(4)
         self.T = T_new
         return ok
 
