@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from egoshot import geometry as geo
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
-from egoshot.perception.tracking import MAX_STEP, ObjectTracker, object_frame
+from egoshot.perception.tracking import MAX_STEP, RELEASE_STEP, ObjectTracker, object_frame, settle
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "tabletop_frames"
 
@@ -105,6 +105,34 @@ def test_tracker_rejects_a_step_over_max_step(tracked_box):
     assert tracker.fitness > 0.9 and np.allclose(tracker.T, T0)  # refused for the step, not the fit
     assert tracker.update(_move(cloud, T0, [MAX_STEP[0] - 0.005, 0.0, 0.0], 0.0)[0])
     assert not tracker.update(moved[:10])  # too few points near the object
+
+
+def test_settle_stands_a_tilted_pose_upright_about_its_centre(tracked_box):
+    """A carried pose tilted 25 deg and yawed 40 deg settles with z on the table normal, the yaw kept
+    and the object's centre where it was (it may stand on something, so no height is imposed)."""
+    cloud, T0, tracker = tracked_box
+    centre = tracker.points.mean(axis=0)
+    yaw = np.eye(4)
+    yaw[:3, :3] = Rotation.from_rotvec(np.radians(40) * N).as_matrix()
+    tilt = np.eye(4)
+    tilt[:3, :3] = Rotation.from_rotvec(np.radians(25) * E1).as_matrix()
+    T_carried = tilt @ yaw @ T0
+    T = settle(T_carried, TABLE, centre)
+    assert np.allclose(T[:3, 2], N, atol=1e-9)
+    assert np.allclose(T[:3, :3] @ centre + T[:3, 3], T_carried[:3, :3] @ centre + T_carried[:3, 3])
+    heading = np.degrees(geo.rotation_distance(T[:3, :3], T0[:3, :3]))
+    assert abs(heading - 40) < 5  # the tilt's own share of the heading is small at 25 deg
+    assert np.allclose(settle(T0, TABLE, centre), T0)
+
+
+def test_released_object_may_be_corrected_by_more_than_max_step(tracked_box):
+    """A put-down object's pose is re-measured with RELEASE_STEP: a 6 cm error is refused by the
+    everyday bound but taken with the release bound."""
+    cloud, T0, tracker = tracked_box
+    moved, T_true = _move(cloud, T0, [0.06, 0.0, 0.0], 0.0)
+    assert not tracker.update(moved, T0)
+    assert tracker.update(moved, T0, max_step=RELEASE_STEP)
+    assert np.linalg.norm(tracker.T[:3, 3] - T_true[:3, 3]) < 0.003
 
 
 def test_real_tum_frame_table_and_objects():

@@ -40,8 +40,8 @@ from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points,
                                       interaction_segments)
 from egoshot.motion.trajectory import directional_actions, hampel, runs, smooth, smooth_poses
 from egoshot.perception.lifting import lift_hand
-from egoshot.perception.segmentation import backproject, cluster_objects, fit_table
-from egoshot.perception.tracking import ObjectTracker, SceneOdometry, object_frame
+from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
+from egoshot.perception.tracking import MAX_STEP, RELEASE_STEP, ObjectTracker, SceneOdometry, object_frame, settle
 from egoshot.recording.reader import Recording
 
 MAX_RANGE = 1.5  # m: depth beyond this is the room, not the task
@@ -51,6 +51,8 @@ TABLE_CLEARANCE = 0.008  # m: points this low in an object's frame are the table
 ON_MODEL = 0.003  # m: a scene point this close to an object's model is the object
 HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or bones are the hand
 FOREARM = (0.30, 0.05)  # m: length and radius of the forearm behind the wrist, removed like the hand
+MOVING_PART = 0.15  # m: while the fingers hold a fixed object, the scene this near them may move with them
+GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
 BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
 
@@ -175,7 +177,8 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                 continue
             plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
             trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
-            state = _Tracking(trackers, SceneOdometry(hand_points(_scene(depth, K, config), kp)[1], plane.normal))
+            odometry = SceneOdometry(hand_points(_scene(depth, K, config), kp)[1], plane.normal)
+            state = _Tracking(trackers, odometry, plane)
             T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
             dist = np.full((len(trackers), n), np.inf)
         elif not state.step(depth, K, kp, masks, config, i, dist):
@@ -222,19 +225,27 @@ class _Tracking:
     The camera's motion comes from the static scene (``SceneOdometry``).  An object stays where it is
     in the first camera's frame (the world) unless the fingers hold it and it is portable: then it
     moves with the hand.  Where the hand is away from an object, ICP corrects its pose a little (it
-    may have been moved unseen).
+    may have been moved unseen).  A released object is put down upright and may be
+    corrected more, once: its carried pose holds the hand's rotation noise times the lever arm.
     """
 
-    def __init__(self, trackers: list[ObjectTracker], odometry: SceneOdometry):
-        self.trackers, self.odometry = trackers, odometry
+    def __init__(self, trackers: list[ObjectTracker], odometry: SceneOdometry, plane: Plane):
+        self.trackers, self.odometry, self.plane = trackers, odometry, plane  # plane: first camera's frame
         self.T_ref_obj = [tr.T.copy() for tr in trackers]  # in the first camera's frame
         self.held: list[np.ndarray | None] = [None] * len(trackers)  # T_gripper_obj while held
+        self.released = [False] * len(trackers)  # put down, not yet re-measured
+        self.apart = [0] * len(trackers)  # frames in a row the fingertips are seen away from each object
+        self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
+        # drawer's handle, a lid's edge), gripper frame: it may move with the hand
 
     def step(self, depth, K, kp, masks, config, i, dist) -> bool:
         """Frame i; False if the camera's pose cannot be found in it."""
         scene = _scene(depth, K, config)
         hand, rest = hand_points(scene, kp)
-        T_cam_ref = self.odometry.update(rest)
+        static = rest
+        if kp is not None and any(p is not None for p in self.part):  # what the hand pulls is not static
+            static = rest[np.linalg.norm(rest - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) > MOVING_PART]
+        T_cam_ref = self.odometry.update(static)
         if T_cam_ref is None:
             return False
         T_grip = gripper_from_hand(kp)[0] if kp is not None else None
@@ -248,19 +259,33 @@ class _Tracking:
                                                                 masks == int(tr.name.split("_")[1]))
                 near = tr.near(points, T)
                 near = near[geo.transform_points(np.linalg.inv(T), near)[:, 2] > TABLE_CLEARANCE]
-                if tr.update(near, T):
+                if tr.update(near, T, max_step=RELEASE_STEP if self.released[k] else MAX_STEP):
                     self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ tr.T
+                    self.released[k] = False
             tr.hold(T_cam_ref @ self.T_ref_obj[k])
-            dist[k, i] = hand_object_distance(near_hand, kp, tr.points_cam(), tr.T)
+            model = tr.points_cam()
+            if self.part[k] is not None and T_grip is not None:  # the gripped part has moved with the hand
+                model = np.concatenate([model, geo.transform_points(T_grip, self.part[k])])
+            dist[k, i] = hand_object_distance(near_hand, kp, model, tr.T)
         if T_grip is None:
             return True  # holding is judged only where the hand is seen
         # An online guess of what the fingers hold, for the prediction only (the events come later).
         nearest = int(np.argmin(dist[:, i]))
         for k, tr in enumerate(self.trackers):
-            if k == nearest and dist[k, i] < config.hold_distance and self.held[k] is None and tr.portable:
+            if np.isfinite(dist[k, i]):  # let go: as many frames apart as the events need (hysteresis)
+                self.apart[k] = self.apart[k] + 1 if dist[k, i] > config.events.open_above else 0
+            grips = k == nearest and dist[k, i] < config.hold_distance
+            if grips and tr.portable and self.held[k] is None:
                 self.held[k] = np.linalg.inv(T_grip) @ tr.T
-            elif np.isfinite(dist[k, i]) and dist[k, i] > config.events.open_above:
-                self.held[k] = None
+            elif grips and not tr.portable and self.part[k] is None:
+                model = tr.points_cam()
+                patch = model[np.linalg.norm(model - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) < GRIPPED_PART]
+                self.part[k] = geo.transform_points(np.linalg.inv(T_grip), patch)
+            elif self.apart[k] >= config.events.open_frames:
+                if self.held[k] is not None:
+                    self.T_ref_obj[k] = settle(self.T_ref_obj[k], self.plane, tr.points.mean(axis=0))
+                    self.released[k] = True
+                self.held[k] = self.part[k] = None
         return True
 
 

@@ -13,6 +13,22 @@ LOST_FITNESS = 0.25  # scene odometry: below this share of matched keyframe poin
 MIN_STRUCTURE = 250  # scene odometry: fewer points off table-parallel planes than this is degenerate
 PORTABLE_SIZE = 0.18  # m: wider objects (cabinets, boxes, scales) are never carried by the hand
 MAX_STEP = (0.02, np.radians(5))  # ICP may correct a prediction by at most this much per frame
+RELEASE_STEP = (0.10, np.radians(30))  # ...and a just-released object's, carried on the hand's noisy pose
+
+
+def settle(T_obj: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
+    """The pose T_obj (same frame as ``plane``) turned upright about the object's ``centre`` (object
+    frame): an object frame has z along the table normal (see ``object_frame``), and a put-down object
+    stands, so only its yaw and place are kept.  Its height is kept: it may stand on another object."""
+    z = plane.normal
+    x = T_obj[:3, 0] - (T_obj[:3, 0] @ z) * z
+    if np.linalg.norm(x) < 1e-6:  # x along the normal: take y's heading instead
+        x = np.cross(T_obj[:3, 1] - (T_obj[:3, 1] @ z) * z, z)
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    T[:3, 3] = T_obj[:3, :3] @ centre + T_obj[:3, 3] - T[:3, :3] @ centre
+    return T
 
 
 def object_frame(cloud: np.ndarray, plane: Plane) -> np.ndarray:
@@ -66,9 +82,10 @@ class ObjectTracker:
         """Take the pose T without measuring it (the object is hidden or being touched)."""
         self.T = T
 
-    def update(self, near: np.ndarray, T_pred: np.ndarray | None = None, min_fitness: float = 0.4) -> bool:
+    def update(self, near: np.ndarray, T_pred: np.ndarray | None = None, min_fitness: float = 0.4,
+               max_step: tuple[float, float] = MAX_STEP) -> bool:
         """Align to ``near`` (camera-frame scene points about the object, hand removed); False (and the
-        pose becomes the prediction) if too few points or too poor a fit."""
+        pose becomes the prediction) if too few points, too poor a fit or a correction beyond max_step."""
         import open3d as o3d
 
         T_pred = self.T if T_pred is None else T_pred
@@ -86,7 +103,7 @@ class ObjectTracker:
                 T_try = result.transformation
             self.fitness = float(result.fitness)
             step = np.linalg.inv(T_pred) @ T_try
-            plausible = np.linalg.norm(step[:3, 3]) < MAX_STEP[0] and geo.rotation_angle(step[:3, :3]) < MAX_STEP[1]
+            plausible = np.linalg.norm(step[:3, 3]) < max_step[0] and geo.rotation_angle(step[:3, :3]) < max_step[1]
             if self.fitness >= min_fitness and plausible:
                 ok, T_new = True, np.array(T_try)
         else:
