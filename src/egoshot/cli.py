@@ -113,6 +113,25 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--truth", required=True, metavar="REC", help="the synthetic recording it was extracted from")
     sc.add_argument("--json", action="store_true", help="print the scores as one JSON line")
 
+    tr = sub.add_parser("train", help="train a coarse diffusion policy from one demo (proliferated) into a bundle")
+    tr.add_argument("demo", metavar="DEMO")
+    tr.add_argument("--out", required=True, metavar="BUNDLE", help="output bundle folder (must not exist)")
+    tr.add_argument("--preset", choices=("quick", "full"), default="quick")
+    tr.add_argument("--encoder", choices=("dp3", "pointnet", "none"), default="dp3",
+                    help="point-cloud encoder (none: state only, the ablation)")
+    tr.add_argument("--seed", type=_seed, default=0)
+    tr.add_argument("--resume", action="store_true", help="continue an interrupted training in --out")
+    tr.add_argument("--force", action="store_true", help="start --out afresh if it exists")
+    tr.add_argument("--json", action="store_true", help="print a summary as one JSON line")
+
+    ev = sub.add_parser("eval", help="evaluate a bundle in the robot world")
+    ev.add_argument("bundle", metavar="BUNDLE")
+    ev.add_argument("--task", type=_task, default=DEFAULT_TASK)
+    ev.add_argument("--episodes", type=_positive, default=10)
+    ev.add_argument("--seed", type=_seed, default=1000,
+                    help="episode i uses seed + i (keep them off the training seeds)")
+    ev.add_argument("--json", action="store_true", help="print the evaluation JSON as the last line")
+
     hd = sub.add_parser("hands", help="detect hand keypoints in photos (MediaPipe HandLandmarker, offline)")
     hd.add_argument("images", nargs="+", metavar="IMAGE")
     hd.add_argument("--json", action="store_true", help="print one JSON object with every detection")
@@ -147,6 +166,41 @@ def cmd_score_extraction(args) -> int:
           f"{scores['segment_error_frames']} frames, hand kept in {100 * scores['hand_detection_rate']:.0f}% of frames")
     if args.json:
         print(json.dumps(scores))
+    return 0
+
+
+def cmd_train(args) -> int:
+    from egoshot.policies.bundle import train_bundle
+
+    bundle = train_bundle(args.demo, args.out, preset=args.preset, seed=args.seed, resume=args.resume,
+                          force=args.force, encoder=args.encoder)
+    m = bundle.meta
+    print(f"wrote {args.out}: {m['episodes']} proliferated episodes ({m['samples']} samples), "
+          f"{m['train']['steps']} steps in {m['train_seconds']:.0f} s, final loss {m['loss'][-1][1]:.4f}")
+    if args.json:
+        print(json.dumps({"bundle": str(args.out), **{k: m[k] for k in ("episodes", "samples", "train_seconds")},
+                          "final_loss": m["loss"][-1][1], "references": bundle.references}))
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from egoshot.control.executor import CoarseExecutor
+    from egoshot.evaluation import evaluate
+    from egoshot.evaluation.metrics import format_table
+    from egoshot.policies.bundle import Bundle
+    from egoshot.sim import make
+
+    bundle = Bundle.load(args.bundle)
+    env = make(args.task, robot="panda")
+    try:
+        summary = evaluate(env, CoarseExecutor(bundle, seed=args.seed), args.episodes, args.seed, progress=True,
+                           variants=list(env.task.variants))
+    finally:
+        env.close()
+    print(f"{args.task}: bundle {args.bundle}, {args.episodes} episodes from seed {args.seed}")
+    print(format_table(summary))
+    if args.json:
+        print(json.dumps(summary))
     return 0
 
 
@@ -291,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {"tasks": cmd_tasks, ("sim", "experts"): cmd_sim_experts, ("sim", "render"): cmd_sim_render,
                 "synth": cmd_synth, "hands": cmd_hands, "extract": cmd_extract,
-                "score-extraction": cmd_score_extraction}
+                "score-extraction": cmd_score_extraction, "train": cmd_train, "eval": cmd_eval}
     key = args.command if args.command != "sim" else ("sim", args.sim_command)
     try:
         return handlers[key](args)

@@ -93,6 +93,7 @@ class CameraFrame:
 
 class TaskEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_DT))}
+    control_dt = CONTROL_DT  # s per step
 
     def __init__(self, task: Task, robot: str = "panda", obs_mode: str = "state",
                  camera_size: tuple[int, int] = (240, 320), render_mode: str | None = "rgb_array",

@@ -1,0 +1,1 @@
+"""Closed-loop execution of trained policies: coarse/fine scheduling and safety limits."""

@@ -1,0 +1,148 @@
+"""The coarse executor: a trained bundle driving the robot, one coarse action every ``COARSE_DT``.
+
+At the start of an episode the robot looks with its own cameras (front and side): the segmented
+objects' depth becomes world points, clustered on the fitted table plane as extraction does, and
+each demo object is found among the clusters by upright registration of its demo cloud.  No
+privileged simulator state is read.  Then, every coarse step, the policy sees the current phase's
+reference object (its observed cloud in its frame) and the robot state in that frame, and predicts
+``horizon`` actions, of which ``n_action_steps`` are executed -- fewer when the gripper command changes,
+since the phase and with it the reference frame change then.  Each action becomes an end-effector
+target (the current pose moved by v dt, w dt in the reference frame), which a proportional
+controller tracks at the robot's control rate; the gripper command is the action's.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+from egoshot import geometry as geo
+from egoshot.data.proliferate import state_vector
+from egoshot.errors import UserError
+from egoshot.perception.registration import register_upright
+from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
+from egoshot.policies.encoders import sample_points
+
+CAMERAS = ("front", "side")
+GAIN, ROT_GAIN = 6.0, 5.0  # 1/s: the proportional tracking of a coarse target
+MAX_SPEED, MAX_ANGULAR_SPEED = 0.5, 2.0  # m/s, rad/s
+GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
+
+
+def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
+    """World-frame clusters of what the cameras' segmentation marks as objects, on the fitted table."""
+    masked, plane = [], None
+    for cam in cameras:
+        f = env.render_camera(cam)
+        R, t = f.T_world_cam[:3, :3], f.T_world_cam[:3, 3]
+        if plane is None:
+            p = fit_table(backproject(f.depth, f.K, 2))
+            if p is not None:
+                n = R @ p.normal
+                plane = Plane(n, float(p.offset - n @ t))
+        pts = backproject(f.depth, f.K, 1, f.seg > 0)
+        masked.append(pts @ R.T + t)
+    if plane is None:
+        raise UserError("the robot's cameras see no table plane: cannot locate the objects")
+    return cluster_objects(np.concatenate(masked), plane)
+
+
+class CoarseExecutor:
+    """A bundle behind the evaluation's policy interface: ``reset(env)``, then ``act(obs)`` each step."""
+
+    def __init__(self, bundle, seed: int = 0, name: str | None = None):
+        self.bundle = bundle
+        self.policy = bundle.policy
+        self.name = name or f"egoshot-{bundle.policy.config.encoder}"
+        self.seed = seed
+
+    # -- perception ----------------------------------------------------------------------------
+    def _locate(self, env) -> None:
+        clusters = observe_objects(env)
+        if not clusters:
+            raise UserError("the robot's cameras see no object on the table")
+        self.T_world, self.clouds = {}, {}
+        base = np.zeros(3)
+        free = list(range(len(clusters)))
+        for name in self.bundle.references_by_size():
+            model = self.bundle.clouds[name]
+            best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base), c) for c in free
+                        if _similar_size(model, clusters[c])), key=lambda rc: rc[0].score, default=None)
+            if best is None:
+                best = max(((register_upright(model, clusters[c]), c) for c in free), key=lambda rc: rc[0].score)
+            reg, c = best
+            if len(free) > 1:
+                free.remove(c)
+            self.T_world[name] = reg.T_world_obj
+            local = geo.transform_points(np.linalg.inv(reg.T_world_obj), clusters[c])
+            self.clouds[name] = torch.from_numpy(sample_points(local, self.policy.config.n_points))
+
+    # -- policy interface ----------------------------------------------------------------------
+    def reset(self, env) -> None:
+        self.env = env
+        self.ticks_per_step = max(1, int(round(self.bundle.coarse_dt / env.control_dt)))
+        self._locate(env)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.phase, self.closed = 0, False
+        self.queue: deque = deque()
+        self.history: deque = deque(maxlen=self.policy.config.n_obs_steps)
+        self.tick = 0
+        self.target = env.ee_T()
+
+    @property
+    def reference(self) -> str:
+        return self.bundle.references[min(self.phase, len(self.bundle.references) - 1)]
+
+    def _observe(self) -> tuple[torch.Tensor, np.ndarray]:
+        T_ref_ee = np.linalg.inv(self.T_world[self.reference]) @ self.env.ee_T()
+        state = state_vector(T_ref_ee, self.closed, self.phase / max(1, self.bundle.n_events))
+        return self.clouds[self.reference], state
+
+    def _plan(self) -> None:
+        while len(self.history) < self.history.maxlen:  # at the start: the first observation, repeated
+            self.history.appendleft(self.history[0])
+        points = torch.stack([c for c, _ in self.history])[None]
+        states = torch.stack([s for _, s in self.history])[None]
+        actions = self.policy.predict_action(points, states, generator=self.generator)[0].numpy()
+        if not np.all(np.isfinite(actions)):
+            raise FloatingPointError("the policy predicted NaN actions")
+        # The gripper command is a binary decision sampled as a real number: a majority over the next
+        # GRIPPER_VOTE predicted steps keeps one stray sample from closing the hand mid-air.
+        g = actions[:, 6] > 0.5
+        actions[:, 6] = [np.mean(g[k:k + GRIPPER_VOTE]) > 0.5 for k in range(len(g))]
+        self.queue.extend(actions[:self.policy.config.n_action_steps])
+
+    def _next_target(self) -> None:
+        cloud, state = self._observe()
+        self.history.append((cloud, torch.from_numpy(state).float()))
+        if not self.queue:
+            self._plan()
+        a = self.queue.popleft()
+        T_ref = self.T_world[self.reference]
+        T_ref_ee = np.linalg.inv(T_ref) @ self.env.ee_T()
+        self.target = T_ref @ geo.integrate_twist(T_ref_ee, a[:3], a[3:6], self.bundle.coarse_dt)
+        closed = bool(a[6] > 0.5)
+        if closed != self.closed:  # an event: the next phase, with its own reference frame
+            self.closed, self.phase = closed, self.phase + 1
+            self.queue.clear()
+
+    def act(self, obs: dict) -> np.ndarray:
+        if self.tick % self.ticks_per_step == 0:
+            self._next_target()
+        self.tick += 1
+        T = self.env.ee_T()
+        v = _clip(GAIN * (self.target[:3, 3] - T[:3, 3]), MAX_SPEED)
+        w = _clip(ROT_GAIN * geo.matrix_to_axis_angle(self.target[:3, :3] @ T[:3, :3].T), MAX_ANGULAR_SPEED)
+        return np.concatenate([v, w, [float(self.closed)]])
+
+
+def _similar_size(model: np.ndarray, observed: np.ndarray, ratio: float = 1.8) -> bool:
+    a, b = np.ptp(model[:, :2], axis=0).max(), np.ptp(observed[:, :2], axis=0).max()
+    return 1 / ratio < b / max(a, 1e-6) < ratio
+
+
+def _clip(x: np.ndarray, limit: float) -> np.ndarray:
+    n = np.linalg.norm(x)
+    return x * (limit / n) if n > limit else x

@@ -1,0 +1,326 @@
+"""Demonstration proliferation: one demo becomes hundreds of robot training episodes (as BiPD/YOTO do).
+
+A demo is a sequence of **phases**, split at its gripper events.  In each phase the gripper moves
+relative to one **reference object**: the object it is about to close on; while it carries a portable
+object, the object it puts it down on (the nearest one at the release); a fixed object it pulls or
+turns stays the reference.  In its reference frame a phase's trajectory does not depend on where the
+objects stand, so a new episode places the objects anew -- the first one in front of the robot,
+turned to face it as it faced the person, the others moved and turned about their demo places --
+scales them, and rebuilds the world trajectory phase by phase: each phase mapped through its
+reference's new pose, blended into the previous phase's end over its first half, after an approach
+from the robot's start pose.  Episodes out of reach or through the table are dropped.
+
+An episode is what a policy sees and does every coarse step (``COARSE_DT``): the reference object's
+cloud and the robot state in its frame (``state_vector``), and the directional action to the next step
+(linear and angular velocity in that frame, and the gripper command).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from egoshot import geometry as geo
+from egoshot.data.demo import Demo
+from egoshot.errors import UserError
+from egoshot.perception.tracking import PORTABLE_SIZE
+
+COARSE_DT = 0.5  # s: one coarse action; the fine controller (and the robot's control step) runs 10x faster
+CARRIED = 0.03  # m: an object that moved this much while gripped was carried
+STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gripper closed (1), progress (1)
+
+
+@dataclass
+class ProliferationConfig:
+    episodes: int = 300
+    dt: float = COARSE_DT
+    scale: tuple[float, float] = (0.9, 1.1)  # uniform object scale
+    distance: tuple[float, float] = (0.45, 0.70)  # m: the first reference object's distance from the robot base
+    bearing: float = np.radians(20)  # rad: its direction from the base, about +x
+    facing: float = np.radians(25)  # rad: its turn away from facing the robot as it faced the person
+    move: float = 0.04  # m: each other object moved up to this (box, in the table plane) about its demo place
+    turn: float = np.radians(25)  # rad: and turned up to this about the table normal
+    start: tuple[float, float, float] = (0.35, 0.0, 0.35)  # robot's start: ee position (base frame), pointing down
+    start_jitter: float = 0.03  # m
+    reach: tuple[tuple[float, ...], ...] = ((0.15, -0.45, 0.0), (0.85, 0.45, 0.6))  # base frame; z 0: table
+    approach_speed: float = 0.12  # m/s from the start pose to the demo's first pose
+    dwell: int = 1  # coarse steps still at each gripper event, for the gripper to act
+    jitter: float = 0.002  # m: per-point noise of the clouds
+    dropout: float = 0.3  # up to this share of each cloud's points dropped
+    n_points: int = 512
+    seed: int = 0
+
+
+@dataclass
+class Episode:
+    clouds: np.ndarray  # (K, n_points, 3) float32: the reference objects' clouds, each in its own frame
+    cloud_index: np.ndarray  # (T,) int: the cloud each step sees (its phase's reference object's)
+    state: np.ndarray  # (T, STATE_DIM) float32
+    action: np.ndarray  # (T, 7) float32: v (m/s), w (rad/s) in the reference frame, gripper (1 closed)
+    phase: np.ndarray  # (T,) int
+    T_world_ee: np.ndarray  # (T, 4, 4) in the robot's base frame (for checks and plots)
+    T_world_obj: dict[str, np.ndarray] = field(default_factory=dict)  # where each object was placed
+    demo_start: int = 0  # the first step that follows the demo (before it: the approach from the start pose)
+    scale: float = 1.0
+
+
+@dataclass
+class DemoPhases:
+    """A demo resampled every ``dt`` seconds, as the gripper's pose in each phase's reference frame."""
+
+    references: list[str]  # per phase
+    clouds: dict[str, np.ndarray]  # each object's cloud in its own frame
+    T_obj_gripper: np.ndarray  # (S, 4, 4): the gripper in the interactive object's frame
+    T_obj_other: dict[str, np.ndarray]  # name -> (S, 4, 4): each object in the interactive object's frame
+    closed: np.ndarray  # (S,) bool: the gripper command from each sample on (an event's sample: the new one)
+    phase: np.ndarray  # (S,) int
+    T_first_other: dict[str, np.ndarray] = field(default_factory=dict)  # demo place of each object, frame of
+    #                                                                    references[0], at the first sample
+    facing: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0]))  # unit (x, y): toward the person,
+    #                                                                          in references[0]'s frame
+
+    @property
+    def n_events(self) -> int:
+        return len(self.references) - 1
+
+    def in_frame(self, name: str, idx) -> np.ndarray:
+        """The gripper at samples ``idx`` in object ``name``'s frame."""
+        return np.linalg.inv(self.T_obj_other[name][idx]) @ self.T_obj_gripper[idx]
+
+    @property
+    def T_ref_gripper(self) -> np.ndarray:
+        """(S, 4, 4): each sample in its own phase's reference frame."""
+        return np.stack([self.in_frame(self.references[k], i) for i, k in enumerate(self.phase)])
+
+
+def own_clouds(demo: Demo) -> dict[str, np.ndarray]:
+    """Each object's cloud in its own frame (the demo stores them in the interactive object's frame)."""
+    ref = int(demo.meta.get("reference_frame", demo.frames[0]))
+    out = {demo.objects[0]: demo.clouds["object"]}
+    for name in demo.objects[1:]:
+        out[name] = geo.transform_points(np.linalg.inv(demo.T_obj_other[name][ref]), demo.clouds[name])
+    return out
+
+
+def _T_main(demo: Demo, name: str) -> np.ndarray:
+    """(N, 4, 4) object ``name`` in the interactive object's frame per recording frame, gaps filled
+    from the nearest tracked frame."""
+    if name == demo.objects[0]:
+        return np.broadcast_to(np.eye(4), (demo.n_frames, 4, 4)).copy()
+    T = demo.T_obj_other[name]
+    ok = np.flatnonzero(np.isfinite(T[:, 0, 0]))
+    if not len(ok):
+        raise UserError(f"object {name} of the demo was never tracked: re-extract the demo")
+    nearest = ok[np.abs(np.arange(len(T))[:, None] - ok[None]).argmin(axis=1)]
+    return T[nearest]
+
+
+def _moved(demo: Demo, name: str, frames: tuple[int, int], clouds: dict[str, np.ndarray]) -> bool:
+    """Whether object ``name`` moved between two frames, relative to the largest other object (the
+    furniture stays put): a carried object did, a drawer's handle or a dial's knob did not, much."""
+    others = [o for o in demo.objects if o != name]
+    if not others:
+        return False
+    base = max(others, key=lambda o: np.ptp(clouds[o][:, :2], axis=0).max())
+    a, b = (np.linalg.inv(_T_main(demo, base)[f]) @ _T_main(demo, name)[f] for f in frames)
+    return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) > CARRIED)
+
+
+def phase_references(demo: Demo, clouds: dict[str, np.ndarray]) -> list[str]:
+    """The reference object of each phase (len(events) + 1), as the module docstring says."""
+    refs, closed_at = [], {}
+    for e in demo.events:
+        name, at = e["object"], min(e["frame"], demo.n_frames - 1)
+        if e["event"] == "close":
+            closed_at[name] = at
+            refs.append(name)
+            continue
+        portable = np.ptp(clouds[name][:, :2], axis=0).max() < PORTABLE_SIZE
+        if not (portable and _moved(demo, name, (closed_at.get(name, 0), at), clouds)):
+            refs.append(name)  # a fixed object pulled or turned, or nothing carried
+            continue
+        # A carried object let go: the reference is what it was put on (the nearest other object).
+        centre = _T_main(demo, name)[at] @ np.append(clouds[name].mean(axis=0), 1.0)
+        others = [o for o in demo.objects if o != name]
+        refs.append(min(others, key=lambda o: np.linalg.norm(
+            geo.transform_points(_T_main(demo, o)[at], clouds[o]).mean(axis=0) - centre[:3])))
+    return refs + [refs[-1] if refs else demo.objects[0]]
+
+
+def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases:
+    clouds = own_clouds(demo)
+    refs = phase_references(demo, clouds)
+    t = demo.timestamps
+    times = np.arange(t[0], t[-1] + 1e-9, dt)
+    event_t = np.array([e["frame"] / demo.fps for e in demo.events])
+    # Each event gets a sample of its own at its time, then `dwell` more, still, with the new command.
+    times = np.sort(np.concatenate([times[~np.isin(np.round(times / dt), np.round(event_t / dt))], event_t]))
+    G = _interpolate_poses(t, demo.T_obj_gripper, times)
+    frames = np.clip(np.round(times * demo.fps).astype(int), 0, demo.n_frames - 1)
+    phase = np.searchsorted(event_t, times, side="right")  # events passed (an event's own sample: after it)
+    closed = np.array([_closed_after(demo.events[:k]) for k in phase])
+    idx = np.concatenate([[i] * (1 + dwell * (i > 0 and phase[i] != phase[i - 1])) for i in range(len(times))])
+    first = frames[0]
+    T_first = {o: np.linalg.inv(_T_main(demo, refs[0])[first]) @ _T_main(demo, o)[first] for o in demo.objects}
+    facing = np.array([1.0, 0.0])
+    ref = int(demo.meta.get("reference_frame", demo.frames[0]))
+    if np.isfinite(demo.T_cam_obj[ref]).all():  # the person's camera, seen from the first reference object
+        T_r0_cam = np.linalg.inv(demo.T_cam_obj[ref] @ _T_main(demo, refs[0])[ref])
+        if np.linalg.norm(T_r0_cam[:2, 3]) > 1e-6:
+            facing = T_r0_cam[:2, 3] / np.linalg.norm(T_r0_cam[:2, 3])
+    others = {o: _T_main(demo, o)[frames][idx] for o in demo.objects}
+    return DemoPhases(references=refs, clouds=clouds, T_obj_gripper=G[idx], T_obj_other=others, closed=closed[idx],
+                      phase=phase[idx], T_first_other=T_first, facing=facing)
+
+
+def _closed_after(events: list[dict]) -> bool:
+    return bool(events) and events[-1]["event"] == "close"
+
+
+def _interpolate_poses(t: np.ndarray, T: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Poses at ``times``: positions linearly, rotations by slerp, across gaps in ``t``."""
+    out = np.tile(np.eye(4), (len(times), 1, 1))
+    for k in range(3):
+        out[:, k, 3] = np.interp(times, t, T[:, k, 3])
+    if len(t) == 1:
+        out[:, :3, :3] = T[0, :3, :3]
+    else:
+        out[:, :3, :3] = Slerp(t, Rotation.from_matrix(T[:, :3, :3]))(np.clip(times, t[0], t[-1])).as_matrix()
+    return out
+
+
+def state_vector(T_ref_ee: np.ndarray, closed: bool, progress: float) -> np.ndarray:
+    """What the policy knows of the robot: ee pose in the reference frame, gripper command, events done."""
+    return np.concatenate([T_ref_ee[:3, 3], geo.rot6d_from_matrix(T_ref_ee[:3, :3]), [float(closed), progress]])
+
+
+def directional_action(T0: np.ndarray, T1: np.ndarray, dt: float, gripper: float) -> np.ndarray:
+    v, w = geo.twist_between(T0, T1, dt)
+    return np.concatenate([v, w, [gripper]])
+
+
+def _yaw(angle: float, p=(0.0, 0.0, 0.0)) -> np.ndarray:
+    return geo.make_T(Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix(), p)
+
+
+def _scaled(T: np.ndarray, s: float) -> np.ndarray:
+    out = np.array(T, dtype=float)
+    out[..., :3, 3] *= s
+    return out
+
+
+def _blend(T: np.ndarray, T_was: np.ndarray, T_is: np.ndarray, n: int) -> np.ndarray:
+    """Poses T (S, 4, 4) bent by the offset from T_is to T_was (where the last pose was, and where this
+    phase's frame puts it), in full over the still samples it starts with (the dwell), then fading
+    out over n samples."""
+    out = T.copy()
+    dp = T_was[:3, 3] - T_is[:3, 3]
+    dr = geo.matrix_to_axis_angle(T_was[:3, :3] @ T_is[:3, :3].T)
+    still = int(np.argmax(~np.all(np.isclose(T, T[0], atol=1e-12), axis=(1, 2)))) or len(T)
+    for i in range(len(T)):
+        a = 1.0 if i < still else 0.5 * (1 + np.cos(np.pi * min(1.0, (i - still + 1) / n)))  # 1 -> 0
+        out[i, :3, 3] += a * dp
+        out[i, :3, :3] = geo.axis_angle_to_matrix(a * dr) @ T[i, :3, :3]
+    return out
+
+
+def _approach(T_from: np.ndarray, T_to: np.ndarray, n: int) -> np.ndarray:
+    s = 0.5 * (1 - np.cos(np.pi * np.arange(n) / n))
+    rots = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T_from[:3, :3], T_to[:3, :3]])))(s).as_matrix()
+    out = np.tile(np.eye(4), (n, 1, 1))
+    out[:, :3, :3] = rots
+    out[:, :3, 3] = T_from[:3, 3] + s[:, None] * (T_to[:3, 3] - T_from[:3, 3])
+    return out
+
+
+def _augment_cloud(cloud: np.ndarray, s: float, config: ProliferationConfig, rng: np.random.Generator) -> np.ndarray:
+    from egoshot.policies.encoders import sample_points
+
+    keep = rng.random(len(cloud)) >= rng.uniform(0, config.dropout)
+    pts = cloud[keep] if keep.sum() >= 10 else cloud
+    pts = sample_points(pts * s, config.n_points)
+    return (pts + rng.normal(0, config.jitter, pts.shape)).astype(np.float32)
+
+
+def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random.Generator) -> Episode | None:
+    """One new episode (see the module docstring), or None if it is out of reach or through the table."""
+    s = float(rng.uniform(*config.scale))
+    r0 = phases.references[0]
+    d, bearing = rng.uniform(*config.distance), rng.uniform(-config.bearing, config.bearing)
+    centre = d * np.array([np.cos(bearing), np.sin(bearing), 0.0])
+    # Turn r0 so that its direction toward the person points at the robot's base (+- facing).
+    to_base = np.arctan2(-centre[1], -centre[0])
+    yaw = to_base - np.arctan2(phases.facing[1], phases.facing[0]) + rng.uniform(-config.facing, config.facing)
+    T_world = {r0: _yaw(yaw, centre)}
+    for name, T in phases.T_first_other.items():
+        if name != r0:
+            nudge = _yaw(rng.uniform(-config.turn, config.turn), [*rng.uniform(-config.move, config.move, 2), 0.0])
+            T_world[name] = T_world[r0] @ _scaled(T, s) @ nudge
+    # The world trajectory, phase by phase.
+    parts, last = [], None
+    for k in range(phases.n_events + 1):
+        idx = np.flatnonzero(phases.phase == k)
+        if not len(idx):
+            continue
+        T_ref = T_world[phases.references[k]]
+        P = T_ref @ _scaled(phases.in_frame(phases.references[k], idx), s)
+        if parts:  # the previous phase's last sample, as this phase's frame places it
+            T_is = T_ref @ _scaled(phases.in_frame(phases.references[k], [last])[0], s)
+            P = _blend(P, parts[-1][-1], T_is, max(1, len(idx) // 2))
+        parts.append(P)
+        last = idx[-1]
+    T_ee = np.concatenate(parts)
+    start = geo.make_T(np.diag([1.0, -1.0, -1.0]),
+                       np.asarray(config.start) + rng.uniform(-config.start_jitter, config.start_jitter, 3))
+    n_app = max(2, int(np.ceil(np.linalg.norm(T_ee[0, :3, 3] - start[:3, 3]) / config.approach_speed / config.dt)))
+    T_ee = np.concatenate([_approach(start, T_ee[0], n_app), T_ee])
+    phase = np.concatenate([np.zeros(n_app, int), phases.phase])
+    closed = np.concatenate([np.zeros(n_app, bool), phases.closed])
+    lo, hi = (np.asarray(b) for b in config.reach)
+    if np.any(T_ee[:, :3, 3] < lo) or np.any(T_ee[:, :3, 3] > hi):
+        return None
+    # What the policy sees and does each step.  The executor knows the phase only from its own gripper
+    # commands, so a step's frame, state and action belong to the phase before its command is given:
+    # the event's step still sits in the old phase, and issues the new command.
+    seen_phase = np.concatenate([[0], phase[:-1]])
+    command_before = np.concatenate([[False], closed[:-1]])
+    names = list(phases.clouds)
+    clouds = np.stack([_augment_cloud(phases.clouds[name], s, config, rng) for name in names])
+    n = len(T_ee)
+    cloud_index = np.empty(n, int)
+    state = np.empty((n, STATE_DIM), np.float32)
+    action = np.empty((n, 7), np.float32)
+    for j in range(n):
+        ref = phases.references[seen_phase[j]]
+        T_inv = np.linalg.inv(T_world[ref])
+        cloud_index[j] = names.index(ref)
+        state[j] = state_vector(T_inv @ T_ee[j], command_before[j], seen_phase[j] / max(1, phases.n_events))
+        nxt = min(j + 1, n - 1)
+        action[j] = directional_action(T_inv @ T_ee[j], T_inv @ T_ee[nxt], config.dt, float(closed[j]))
+    return Episode(clouds=clouds, cloud_index=cloud_index, state=state, action=action, phase=seen_phase,
+                   T_world_ee=T_ee, T_world_obj=T_world, demo_start=n_app, scale=s)
+
+
+def proliferate(demo: Demo, config: ProliferationConfig = ProliferationConfig(), progress: bool = False
+                ) -> list[Episode]:
+    """``config.episodes`` valid episodes from one demo (drawing more where some are dropped)."""
+    from tqdm import tqdm
+
+    phases = demo_phases(demo, config.dt, config.dwell)
+    rng = np.random.default_rng(config.seed)
+    episodes, tries = [], 0
+    bar = tqdm(total=config.episodes, desc="proliferate", unit="ep", disable=not progress, leave=False)
+    while len(episodes) < config.episodes:
+        tries += 1
+        if tries > 20 * config.episodes:
+            raise UserError(f"only {len(episodes)} of {tries} proliferated episodes are within the robot's "
+                            "reach: "
+                            "the demo's motion does not fit the robot's workspace")
+        ep = make_episode(phases, config, rng)
+        if ep is not None:
+            episodes.append(ep)
+            bar.update()
+    bar.close()
+    return episodes

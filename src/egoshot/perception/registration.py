@@ -1,0 +1,88 @@
+"""Finding a known object in a new scene: an upright object model registered to an observed cloud.
+
+Objects stand on the table, so the search is over the turn about the table normal (every 15 deg,
+each refined by point-to-point ICP) rather than all rotations; the turn that explains the most of
+both clouds wins.  An object that looks alike under several turns (a cylinder, a sphere) is
+ambiguous: among the turns that fit about as well as the best, the one whose ``facing`` direction
+points most toward ``toward`` (e.g. the robot) is taken, as the person faced it in the demo.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from egoshot import geometry as geo
+from egoshot.perception.segmentation import to_cloud
+
+YAW_STEPS = 24
+ICP_DISTANCES = (0.03, 0.012)  # m: coarse, then fine correspondence distance
+INLIER = 0.01  # m: a point this close to the other cloud is explained by it
+TIE = 0.05  # score difference within which two turns are a tie
+SMALL = 0.06  # m: a model narrower than this shows no usable turn (a grape seen from one side)
+
+
+@dataclass
+class Registration:
+    T_world_obj: np.ndarray
+    score: float  # mean share of model and observed points within INLIER of the other cloud
+    ambiguous: bool  # several turns fit about equally well
+
+
+def _score(a: np.ndarray, b: np.ndarray, tree_b: cKDTree, tree_a: cKDTree) -> float:
+    return 0.5 * (np.mean(tree_b.query(a)[0] < INLIER) + np.mean(tree_a.query(b)[0] < INLIER))
+
+
+def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray | None = None,
+                     toward: np.ndarray | None = None) -> Registration:
+    """T_world_obj placing ``model`` (P, 3; its own frame, z up, origin on the table) on ``observed``
+    (Q, 3; world frame, z up).  ``facing``: a unit (x, y) direction in the model frame; ``toward``: a
+    world point it should face when turns tie."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    src = to_cloud(model).voxel_down_sample(0.004)
+    dst = to_cloud(observed).voxel_down_sample(0.004)
+    model_pts, obs_pts = np.asarray(src.points), np.asarray(dst.points)
+    tree_obs = cKDTree(obs_pts)
+    obs_centre = obs_pts.mean(axis=0)
+    table_z = np.percentile(obs_pts[:, 2], 1) - np.percentile(model_pts[:, 2], 1)
+    crit = reg.ICPConvergenceCriteria(max_iteration=30)
+    candidates = []
+    for yaw in np.arange(YAW_STEPS) * 2 * np.pi / YAW_STEPS:
+        R = geo.axis_angle_to_matrix([0.0, 0.0, yaw])
+        p = obs_centre - R @ model_pts.mean(axis=0)
+        T = geo.make_T(R, [p[0], p[1], table_z])
+        for dist in ICP_DISTANCES:
+            T = reg.registration_icp(src, dst, dist, T, reg.TransformationEstimationPointToPoint(), crit).transformation
+        T = _upright(np.array(T))
+        moved = geo.transform_points(T, model_pts)
+        candidates.append((_score(moved, obs_pts, tree_obs, cKDTree(moved)), T))
+    best = max(s for s, _ in candidates)
+    ties = [(s, T) for s, T in candidates if s >= best - TIE]
+    score, T = max(ties, key=lambda c: c[0])
+    ambiguous = len(ties) > 1 and max(geo.rotation_distance(T[:3, :3], U[:3, :3]) for _, U in ties) > 0.3
+    if facing is not None and toward is not None:
+        to = np.asarray(toward, float)[:2] - T[:2, 3]
+        if np.ptp(model_pts[:, :2], axis=0).max() < SMALL:  # no turn to see: face ``toward``, about the centre
+            yaw = np.arctan2(to[1], to[0]) - np.arctan2(facing[1], facing[0])
+            R = geo.axis_angle_to_matrix([0.0, 0.0, yaw])
+            c = model_pts.mean(axis=0)
+            T = geo.make_T(R, T[:3, :3] @ c + T[:3, 3] - R @ c)
+        elif ambiguous:  # several turns fit: the one facing ``toward``
+            def faces(U):
+                d = U[:2, :2] @ np.asarray(facing, float)
+                return d @ (np.asarray(toward, float)[:2] - U[:2, 3])
+            score, T = max(ties, key=lambda c: faces(c[1]))
+    return Registration(T_world_obj=T, score=float(score), ambiguous=bool(ambiguous))
+
+
+def _upright(T: np.ndarray) -> np.ndarray:
+    """T with its z axis put back on world z (ICP on partial clouds may tilt it a little)."""
+    x = T[:3, 0] - T[2, 0] * np.array([0.0, 0.0, 1.0])
+    x /= max(np.linalg.norm(x), 1e-9)
+    out = T.copy()
+    out[:3, :3] = np.stack([x, np.cross([0.0, 0.0, 1.0], x), [0.0, 0.0, 1.0]], axis=1)
+    return out

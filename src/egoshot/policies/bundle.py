@@ -1,0 +1,137 @@
+"""The policy bundle: what ``egoshot train`` writes and ``egoshot eval`` runs.
+
+    BUNDLE/
+      bundle.json        phases' reference objects, events, coarse step, configs, training log
+      objects/NAME.npy   each object's demo cloud in its own frame (found again at execution)
+      policy/            config.json + model.safetensors (EMA weights)
+      checkpoint/        the latest training state (resume from it with --resume)
+      plots/loss.png
+
+The training folder is the bundle itself: checkpoints land in it as training goes, ``bundle.json``
+and ``policy/`` only at the end (atomically), so a bundle without ``bundle.json`` is unfinished.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from egoshot.data.demo import Demo
+from egoshot.data.proliferate import COARSE_DT, ProliferationConfig, demo_phases, proliferate
+from egoshot.errors import UserError
+from egoshot.io import atomic_path, check_writable_folder
+from egoshot.policies.diffusion.configuration import DiffusionConfig
+from egoshot.policies.diffusion.modeling import DiffusionPolicy
+from egoshot.policies.training import CHECKPOINT, PRESETS, TrainConfig, WindowDataset, train
+
+BUNDLE_FILE = "bundle.json"
+
+
+@dataclass
+class Bundle:
+    policy: DiffusionPolicy
+    references: list[str]  # per phase: the object the gripper moves relative to
+    clouds: dict[str, np.ndarray]  # name -> (P, 3) in its own frame
+    facing: dict[str, np.ndarray] = field(default_factory=dict)  # name -> unit (x, y) toward the person
+    coarse_dt: float = COARSE_DT
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_events(self) -> int:
+        return len(self.references) - 1
+
+    def references_by_size(self) -> list[str]:
+        """The reference objects, largest first (they are found first, so small ones cannot take their place)."""
+        names = list(dict.fromkeys(self.references))
+        return sorted(names, key=lambda n: -np.ptp(self.clouds[n][:, :2], axis=0).max())
+
+    def save(self, out: Path) -> None:
+        out = Path(out)
+        (out / "objects").mkdir(parents=True, exist_ok=True)
+        for name, cloud in self.clouds.items():
+            with atomic_path(out / "objects" / f"{name}.npy") as tmp:
+                np.save(tmp, cloud.astype(np.float32))
+        self.policy.save(out / "policy", overwrite=True)
+        doc = {"format": "egoshot-bundle", "version": 1, "references": self.references,
+               "facing": {k: v.tolist() for k, v in self.facing.items()}, "coarse_dt": self.coarse_dt, **self.meta}
+        with atomic_path(out / BUNDLE_FILE) as tmp:
+            tmp.write_text(json.dumps(doc, indent=2))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Bundle":
+        path = Path(path)
+        if not (path / BUNDLE_FILE).is_file():
+            unfinished = (path / CHECKPOINT).is_dir()
+            what = "an unfinished training (resume it with --resume)" if unfinished else "not a bundle"
+            raise UserError(f"{path} is {what}: it has no {BUNDLE_FILE}")
+        try:
+            doc = json.loads((path / BUNDLE_FILE).read_text())
+            clouds = {n: np.load(path / "objects" / f"{n}.npy") for n in dict.fromkeys(doc["references"])}
+        except (ValueError, KeyError, OSError) as e:
+            raise UserError(f"{path} is a corrupt bundle ({e}): train it again") from None
+        meta = {k: v for k, v in doc.items() if k not in ("references", "facing", "coarse_dt")}
+        return cls(policy=DiffusionPolicy.load(path / "policy"), references=doc["references"], clouds=clouds,
+                   facing={k: np.asarray(v) for k, v in doc["facing"].items()}, coarse_dt=doc["coarse_dt"], meta=meta)
+
+
+def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", seed: int = 0,
+                 resume: bool = False, force: bool = False, encoder: str = "dp3",
+                 proliferation: ProliferationConfig | None = None, train_config: TrainConfig | None = None,
+                 policy_config: DiffusionConfig | None = None, progress: bool = True) -> Bundle:
+    """Proliferate the demo, train a diffusion policy on it, and write the bundle into ``out``."""
+    import shutil
+
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
+    out = Path(out)
+    if out.exists() and not resume:
+        if not force:
+            raise UserError(f"{out} already exists: choose another --out, pass --resume to continue its "
+                            "training, or --force to start it afresh")
+        shutil.rmtree(out)
+    if resume and not (out / CHECKPOINT).is_dir():
+        raise UserError(f"nothing to resume in {out}: it has no {CHECKPOINT}/ (train without --resume)")
+    check_writable_folder(out)
+    demo = Demo.load(demo_path)
+    t0 = time.perf_counter()
+    prolif = proliferation or ProliferationConfig(seed=seed)
+    train_config = replace(train_config or PRESETS[preset], seed=seed)
+    episodes = proliferate(demo, prolif, progress=progress)
+    phases = demo_phases(demo, prolif.dt, prolif.dwell)
+    torch.manual_seed(seed)
+    policy = DiffusionPolicy(replace(policy_config or DiffusionConfig(), encoder=encoder, n_points=prolif.n_points))
+    data = WindowDataset(episodes, policy.config.n_obs_steps, policy.config.horizon)
+    policy.fit_normalizers(data.points.reshape(-1, 3), data.state, data.action)
+    log = train(policy, data, train_config, out, resume=resume, progress=progress)
+    bundle = Bundle(policy=policy, references=phases.references, clouds=phases.clouds,
+                    facing={phases.references[0]: phases.facing}, coarse_dt=prolif.dt,
+                    meta={"demo": str(Path(demo_path).resolve()), "preset": preset, "seed": seed,
+                          "task": demo.camera.get("task"), "episodes": len(episodes), "samples": len(data),
+                          "proliferation": asdict(prolif), "train": asdict(train_config),
+                          "train_seconds": log["seconds"], "total_seconds": time.perf_counter() - t0,
+                          "loss": log["loss"]})
+    bundle.save(out)
+    _plot_loss(log["loss"], out / "plots" / "loss.png")
+    return bundle
+
+
+def _plot_loss(loss: list, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 3))
+    steps, values = zip(*loss) if loss else ((), ())
+    ax.semilogy(steps, values)
+    ax.set(xlabel="step", ylabel="loss (EMA of batches)", title="diffusion training")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)

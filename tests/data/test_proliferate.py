@@ -1,0 +1,86 @@
+"""Proliferation: one demo -> many episodes whose motion relative to each phase's object is the demo's."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from egoshot import geometry as geo
+from egoshot.data.proliferate import (STATE_DIM, ProliferationConfig, demo_phases, make_episode, own_clouds,
+                                      phase_references, proliferate)
+from egoshot.errors import UserError
+
+@pytest.fixture(scope="module")
+def demo(pick_and_place_demo):
+    return pick_and_place_demo
+
+
+def test_phase_references_follow_the_events(demo):
+    """Approach the cube, carry it relative to the box it is put on, retreat from the box."""
+    assert phase_references(demo, own_clouds(demo)) == ["cube", "box", "box"]
+    phases = demo_phases(demo)
+    assert np.allclose(phases.facing, [0.0, 1.0], atol=1e-6)  # the person stood along +y
+    assert np.allclose(np.ptp(phases.clouds["box"], axis=0), 0.20)  # own frame: centred on its origin
+    assert abs(phases.clouds["box"][:, :2].mean(axis=0)).max() < 1e-9
+
+
+def test_episode_is_the_demo_in_each_reference_frame(demo):
+    """Objects placed afresh (no nudges): after the approach, every step in its phase's reference frame is
+    the demo's pose there, scaled; the state carries it, and the actions integrate to the next pose."""
+    config = ProliferationConfig(move=0.0, turn=0.0, dwell=0)
+    phases = demo_phases(demo, config.dt, config.dwell)
+    rng = np.random.default_rng(0)
+    episodes = [e for e in (make_episode(phases, config, rng) for _ in range(10)) if e is not None]
+    assert len(episodes) >= 5
+    for ep in episodes:
+        demo_part = slice(ep.demo_start, None)
+        for j, k in zip(range(ep.demo_start, len(ep.state)), phases.phase):
+            T = np.linalg.inv(ep.T_world_obj[phases.references[k]]) @ ep.T_world_ee[j]
+            expected = phases.T_ref_gripper[j - ep.demo_start].copy()
+            expected[:3, 3] *= ep.scale
+            assert np.allclose(T, expected, atol=1e-9)
+        assert ep.state.shape[1] == STATE_DIM and np.isfinite(ep.state[demo_part]).all()
+        for j in range(len(ep.state) - 1):  # integrating an action gives the next pose, in that step's frame
+            ref = phases.references[ep.phase[j]]
+            T_inv = np.linalg.inv(ep.T_world_obj[ref])
+            nxt = geo.integrate_twist(T_inv @ ep.T_world_ee[j], ep.action[j, :3], ep.action[j, 3:6], config.dt)
+            assert np.allclose(nxt, T_inv @ ep.T_world_ee[j + 1], atol=1e-6)
+        # The cube stands in front of the robot, its person-side toward the robot's base.
+        T_cube = ep.T_world_obj["cube"]
+        to_base = -T_cube[:2, 3] / np.linalg.norm(T_cube[:2, 3])
+        assert T_cube[:2, :2] @ phases.facing @ to_base > np.cos(config.facing + config.bearing) - 1e-6
+
+
+def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
+    """With the box moved and turned, each phase's second half is still exactly the demo's motion
+    relative to its reference (the first half bends from where the previous phase ended)."""
+    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0))
+    phases = demo_phases(demo, config.dt, config.dwell)
+    rng = np.random.default_rng(1)
+    ep = next(e for e in (make_episode(phases, config, rng) for _ in range(20)) if e is not None)
+    for k, ref in enumerate(phases.references):
+        idx = np.flatnonzero(phases.phase == k)
+        for i in idx[len(idx) // 2 + 1:]:
+            T = np.linalg.inv(ep.T_world_obj[ref]) @ ep.T_world_ee[ep.demo_start + i]
+            assert np.allclose(T, phases.T_ref_gripper[i], atol=1e-9)
+
+
+def test_gripper_commands_and_dwell(demo):
+    """The event's step issues the new command from the old phase; dwell adds still steps after it."""
+    ep = proliferate(demo, ProliferationConfig(episodes=1, dwell=1))[0]
+    g = ep.action[:, 6]
+    switches = np.flatnonzero(np.diff(g) != 0) + 1
+    assert list(g[switches]) == [1.0, 0.0]  # close, then open
+    for j in switches:
+        assert ep.state[j, 9] != g[j]  # the state still holds the old command
+        assert ep.phase[j] == ep.phase[j - 1] and ep.phase[j + 1] == ep.phase[j] + 1
+        assert np.allclose(ep.action[j, :6], 0.0)  # the dwell: still while the gripper acts
+
+
+def test_out_of_reach_episodes_are_dropped(demo):
+    """A reach box that excludes the demo's heights leaves no valid episode: a clear error."""
+    config = ProliferationConfig(episodes=3, reach=((0.15, -0.45, 0.0), (0.85, 0.45, 0.1)))
+    with pytest.raises(UserError, match="reach"):
+        proliferate(demo, config)
+    ok = proliferate(demo, replace(config, reach=ProliferationConfig().reach))
+    assert len(ok) == 3 and all(e.T_world_ee[:, 2, 3].min() >= 0.0 for e in ok)
