@@ -25,9 +25,9 @@ def test_phase_references_follow_the_events(demo):
 
 
 def test_episode_is_the_demo_in_each_reference_frame(demo):
-    """Objects placed afresh (no nudges): after the approach, every step in its phase's reference frame is
+    """Objects placed afresh (no the others where the demo had them): after the approach, every step in its phase's reference frame is
     the demo's pose there, scaled; the state carries it, and the actions integrate to the next pose."""
-    config = ProliferationConfig(move=0.0, turn=0.0, dwell=0)
+    config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), turn=0.0, dwell=0)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(0)
     episodes = [e for e in (make_episode(phases, config, rng) for _ in range(10)) if e is not None]
@@ -52,7 +52,7 @@ def test_episode_is_the_demo_in_each_reference_frame(demo):
 
 
 def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
-    """With the box moved and turned, each phase's second half is still exactly the demo's motion
+    """With the box swung around the cube, moved and turned, each phase's second half is still exactly the demo's motion
     relative to its reference (the first half bends from where the previous phase ended)."""
     config = ProliferationConfig(dwell=0, scale=(1.0, 1.0))
     phases = demo_phases(demo, config.dt, config.dwell)

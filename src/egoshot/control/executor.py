@@ -8,7 +8,12 @@ reference object (its observed cloud in its frame) and the robot state in that f
 ``horizon`` actions, of which ``n_action_steps`` are executed -- fewer when the gripper command changes,
 since the phase and with it the reference frame change then.  Each action becomes an end-effector
 target (the current pose moved by v dt, w dt in the reference frame), which a proportional
-controller tracks at the robot's control rate; the gripper command is the action's.
+controller tracks at the robot's control rate.
+
+The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
+of the event's pose in the reference frame, when the policy asks for the event (or within
+KEY_REACHED anyway), the robot goes onto that pose and the gripper closes or opens there.  With
+``keyframes=False`` (the ablation) the policy's own gripper command decides.
 """
 
 from __future__ import annotations
@@ -29,6 +34,8 @@ CAMERAS = ("front", "side")
 GAIN, ROT_GAIN = 6.0, 5.0  # 1/s: the proportional tracking of a coarse target
 MAX_SPEED, MAX_ANGULAR_SPEED = 0.5, 2.0  # m/s, rad/s
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
+KEY_NEAR, KEY_REACHED = 0.12, 0.01  # m: from a keyframe's pose, where an event may, and will, happen
+SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose
 
 
 def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
@@ -52,8 +59,8 @@ def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
 class CoarseExecutor:
     """A bundle behind the evaluation's policy interface: ``reset(env)``, then ``act(obs)`` each step."""
 
-    def __init__(self, bundle, seed: int = 0, name: str | None = None):
-        self.bundle = bundle
+    def __init__(self, bundle, seed: int = 0, name: str | None = None, keyframes: bool = True):
+        self.bundle, self.keyframes = bundle, keyframes
         self.policy = bundle.policy
         self.name = name or f"egoshot-{bundle.policy.config.encoder}"
         self.seed = seed
@@ -89,6 +96,7 @@ class CoarseExecutor:
         self.queue: deque = deque()
         self.history: deque = deque(maxlen=self.policy.config.n_obs_steps)
         self.tick = 0
+        self.servo = 0  # coarse steps spent going onto a keyframe's pose
         self.target = env.ee_T()
 
     @property
@@ -117,16 +125,42 @@ class CoarseExecutor:
     def _next_target(self) -> None:
         cloud, state = self._observe()
         self.history.append((cloud, torch.from_numpy(state).float()))
+        T_ref = self.T_world[self.reference]
+        if self.keyframes and self._at_keyframe(T_ref):
+            return
         if not self.queue:
             self._plan()
         a = self.queue.popleft()
-        T_ref = self.T_world[self.reference]
         T_ref_ee = np.linalg.inv(T_ref) @ self.env.ee_T()
         self.target = T_ref @ geo.integrate_twist(T_ref_ee, a[:3], a[3:6], self.bundle.coarse_dt)
-        closed = bool(a[6] > 0.5)
-        if closed != self.closed:  # an event: the next phase, with its own reference frame
-            self.closed, self.phase = closed, self.phase + 1
-            self.queue.clear()
+        if not self.keyframes and bool(a[6] > 0.5) != self.closed:
+            self._event(not self.closed)
+
+    def _at_keyframe(self, T_ref: np.ndarray) -> bool:
+        """Keyframe supervision: near the demo's gripper event pose (in the reference object's frame),
+        once the policy also asks for the event or the pose is reached, go to the pose exactly and
+        act the gripper there.  True while this takes the coarse step."""
+        if self.phase >= self.bundle.n_events:
+            return False
+        key = T_ref @ self.bundle.keyposes[self.phase]
+        gap = np.linalg.norm(key[:3, 3] - self.env.ee_T()[:3, 3])
+        if self.servo:  # going onto the pose: once there (or after SERVO_STEPS), act the gripper, still
+            self.servo += 1
+            self.target = key
+            if gap < KEY_REACHED or self.servo > SERVO_STEPS:
+                self.servo = 0
+                self._event(not self.closed)
+            return True
+        asks = bool(self.queue) and bool(self.queue[0][6] > 0.5) != self.closed
+        if gap < KEY_REACHED or (asks and gap < KEY_NEAR):
+            self.servo, self.target = 1, key
+            return True
+        return False
+
+    def _event(self, closed: bool) -> None:
+        """The gripper acts: the next phase, with its own reference frame, so plan afresh."""
+        self.closed, self.phase = closed, self.phase + 1
+        self.queue.clear()
 
     def act(self, obs: dict) -> np.ndarray:
         if self.tick % self.ticks_per_step == 0:

@@ -5,7 +5,7 @@ relative to one **reference object**: the object it is about to close on; while 
 object, the object it puts it down on (the nearest one at the release); a fixed object it pulls or
 turns stays the reference.  In its reference frame a phase's trajectory does not depend on where the
 objects stand, so a new episode places the objects anew -- the first one in front of the robot,
-turned to face it as it faced the person, the others moved and turned about their demo places --
+turned to face it as it faced the person, the others swung around it, moved and turned --
 scales them, and rebuilds the world trajectory phase by phase: each phase mapped through its
 reference's new pose, blended into the previous phase's end over its first half, after an approach
 from the robot's start pose.  Episodes out of reach or through the table are dropped.
@@ -34,14 +34,16 @@ STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gr
 
 @dataclass
 class ProliferationConfig:
-    episodes: int = 300
+    episodes: int = 200
     dt: float = COARSE_DT
     scale: tuple[float, float] = (0.9, 1.1)  # uniform object scale
     distance: tuple[float, float] = (0.45, 0.70)  # m: the first reference object's distance from the robot base
     bearing: float = np.radians(20)  # rad: its direction from the base, about +x
     facing: float = np.radians(25)  # rad: its turn away from facing the robot as it faced the person
-    move: float = 0.04  # m: each other object moved up to this (box, in the table plane) about its demo place
-    turn: float = np.radians(25)  # rad: and turned up to this about the table normal
+    around: float = np.pi  # rad: each other object's place swung about the first one by up to this
+    spread: tuple[float, float] = (0.8, 1.25)  # and its distance from the first one scaled by this
+    turn: float = np.pi  # rad: and the object turned about the table normal by up to this
+    clearance: float = 0.02  # m: objects placed closer than this (in the table plane) overlap: redrawn
     start: tuple[float, float, float] = (0.35, 0.0, 0.35)  # robot's start: ee position (base frame), pointing down
     start_jitter: float = 0.03  # m
     reach: tuple[tuple[float, ...], ...] = ((0.15, -0.45, 0.0), (0.85, 0.45, 0.6))  # base frame; z 0: table
@@ -88,6 +90,11 @@ class DemoPhases:
     def in_frame(self, name: str, idx) -> np.ndarray:
         """The gripper at samples ``idx`` in object ``name``'s frame."""
         return np.linalg.inv(self.T_obj_other[name][idx]) @ self.T_obj_gripper[idx]
+
+    def keyposes(self) -> list[np.ndarray]:
+        """Per event: the gripper's pose at it, in the frame of the phase it ends."""
+        firsts = [int(np.argmax(self.phase == k + 1)) for k in range(self.n_events)]
+        return [self.in_frame(self.references[k], [i])[0] for k, i in enumerate(firsts)]
 
     @property
     def T_ref_gripper(self) -> np.ndarray:
@@ -235,6 +242,16 @@ def _approach(T_from: np.ndarray, T_to: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+def _overlap(T_world: dict, clouds: dict, s: float, clearance: float) -> bool:
+    """Whether any two placed objects' footprints come closer than ``clearance``."""
+    from scipy.spatial import cKDTree
+
+    flat = {n: geo.transform_points(T, clouds[n] * s)[:, :2] for n, T in T_world.items()}
+    names = list(flat)
+    return any(cKDTree(flat[a]).query(flat[b])[0].min() < clearance
+               for i, a in enumerate(names) for b in names[i + 1:])
+
+
 def _augment_cloud(cloud: np.ndarray, s: float, config: ProliferationConfig, rng: np.random.Generator) -> np.ndarray:
     from egoshot.policies.encoders import sample_points
 
@@ -256,8 +273,11 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     T_world = {r0: _yaw(yaw, centre)}
     for name, T in phases.T_first_other.items():
         if name != r0:
-            nudge = _yaw(rng.uniform(-config.turn, config.turn), [*rng.uniform(-config.move, config.move, 2), 0.0])
-            T_world[name] = T_world[r0] @ _scaled(T, s) @ nudge
+            place = _scaled(T, s * rng.uniform(*config.spread))
+            swing = _yaw(rng.uniform(-config.around, config.around))
+            T_world[name] = T_world[r0] @ swing @ place @ _yaw(rng.uniform(-config.turn, config.turn))
+    if _overlap(T_world, phases.clouds, s, config.clearance):
+        return None
     # The world trajectory, phase by phase.
     parts, last = [], None
     for k in range(phases.n_events + 1):

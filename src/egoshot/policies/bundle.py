@@ -38,6 +38,8 @@ class Bundle:
     references: list[str]  # per phase: the object the gripper moves relative to
     clouds: dict[str, np.ndarray]  # name -> (P, 3) in its own frame
     facing: dict[str, np.ndarray] = field(default_factory=dict)  # name -> unit (x, y) toward the person
+    keyposes: list[np.ndarray] = field(default_factory=list)  # per event: the gripper's pose then, in the
+    #                                                            frame of the phase it ends (references[k])
     coarse_dt: float = COARSE_DT
     meta: dict = field(default_factory=dict)
 
@@ -58,7 +60,8 @@ class Bundle:
                 np.save(tmp, cloud.astype(np.float32))
         self.policy.save(out / "policy", overwrite=True)
         doc = {"format": "egoshot-bundle", "version": 1, "references": self.references,
-               "facing": {k: v.tolist() for k, v in self.facing.items()}, "coarse_dt": self.coarse_dt, **self.meta}
+               "facing": {k: v.tolist() for k, v in self.facing.items()}, "coarse_dt": self.coarse_dt,
+               "keyposes": [T.tolist() for T in self.keyposes], **self.meta}
         with atomic_path(out / BUNDLE_FILE) as tmp:
             tmp.write_text(json.dumps(doc, indent=2))
 
@@ -74,9 +77,10 @@ class Bundle:
             clouds = {n: np.load(path / "objects" / f"{n}.npy") for n in dict.fromkeys(doc["references"])}
         except (ValueError, KeyError, OSError) as e:
             raise UserError(f"{path} is a corrupt bundle ({e}): train it again") from None
-        meta = {k: v for k, v in doc.items() if k not in ("references", "facing", "coarse_dt")}
+        meta = {k: v for k, v in doc.items() if k not in ("references", "facing", "coarse_dt", "keyposes")}
         return cls(policy=DiffusionPolicy.load(path / "policy"), references=doc["references"], clouds=clouds,
-                   facing={k: np.asarray(v) for k, v in doc["facing"].items()}, coarse_dt=doc["coarse_dt"], meta=meta)
+                   facing={k: np.asarray(v) for k, v in doc["facing"].items()}, coarse_dt=doc["coarse_dt"],
+                   keyposes=[np.asarray(T) for T in doc["keyposes"]], meta=meta)
 
 
 def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", seed: int = 0,
@@ -109,7 +113,7 @@ def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", 
     policy.fit_normalizers(data.points.reshape(-1, 3), data.state, data.action)
     log = train(policy, data, train_config, out, resume=resume, progress=progress)
     bundle = Bundle(policy=policy, references=phases.references, clouds=phases.clouds,
-                    facing={phases.references[0]: phases.facing}, coarse_dt=prolif.dt,
+                    facing={phases.references[0]: phases.facing}, coarse_dt=prolif.dt, keyposes=phases.keyposes(),
                     meta={"demo": str(Path(demo_path).resolve()), "preset": preset, "seed": seed,
                           "task": demo.camera.get("task"), "episodes": len(episodes), "samples": len(data),
                           "proliferation": asdict(prolif), "train": asdict(train_config),

@@ -1,0 +1,111 @@
+"""The coarse executor: the robot finds the objects with its own cameras, and acts at keyframes."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from egoshot import geometry as geo
+from egoshot.control.executor import KEY_NEAR, KEY_REACHED, CoarseExecutor, observe_objects
+from egoshot.perception.registration import register_upright
+from egoshot.policies.bundle import Bundle
+from egoshot.policies.diffusion.configuration import DiffusionConfig
+from egoshot.policies.diffusion.modeling import DiffusionPolicy
+from egoshot.sim import make
+
+
+def _box_surface(size, n=12):
+    g = [np.linspace(-s / 2, s / 2, n) for s in size]
+    pts = np.array([[x, y, z] for x in g[0] for y in g[1] for z in g[2]])
+    on_face = np.isclose(np.abs(pts / (np.asarray(size) / 2)), 1).any(axis=1)
+    return pts[on_face] + [0.0, 0.0, size[2] / 2]
+
+
+def test_register_upright_recovers_a_turned_and_moved_object():
+    """An L-shaped object (no symmetry) turned 70 deg and moved is found within 5 mm and 3 deg."""
+    model = np.concatenate([_box_surface((0.16, 0.05, 0.08)), _box_surface((0.05, 0.12, 0.08)) + [0.055, 0.085, 0]])
+    T_true = geo.make_T(geo.axis_angle_to_matrix([0, 0, np.radians(70)]), [0.5, -0.1, 0.0])
+    observed = geo.transform_points(T_true, model) + np.random.default_rng(0).normal(0, 0.001, model.shape)
+    reg = register_upright(model, observed)
+    assert np.linalg.norm(reg.T_world_obj[:3, 3] - T_true[:3, 3]) < 0.005
+    assert np.degrees(geo.rotation_distance(reg.T_world_obj[:3, :3], T_true[:3, :3])) < 3
+    assert not reg.ambiguous
+
+
+def test_small_object_faces_the_robot():
+    """A grape-sized object shows no usable turn: its demo 'facing' direction is turned toward the robot."""
+    model = _box_surface((0.02, 0.02, 0.02), n=5)
+    reg = register_upright(model, model + [0.5, 0.2, 0.0], facing=np.array([0.0, 1.0]), toward=np.zeros(3))
+    facing_world = reg.T_world_obj[:2, :2] @ [0.0, 1.0]
+    to_robot = -np.array([0.5, 0.2]) / np.linalg.norm([0.5, 0.2])
+    assert facing_world @ to_robot > 0.99
+
+
+@pytest.fixture(scope="module")
+def grape_env():
+    env = make("scale-grape", robot="panda")
+    env.reset(seed=1000)
+    yield env
+    env.close()
+
+
+def test_robot_cameras_find_the_objects(grape_env):
+    """observe_objects (depth + segmentation of the front and side cameras) gives one cluster per object,
+    each centred within 3 cm of the object (the truth is read here only to check)."""
+    clusters = observe_objects(grape_env)
+    truth = grape_env.object_poses()
+    assert len(clusters) == 2
+    for c in clusters:
+        assert min(np.linalg.norm(c.mean(axis=0)[:2] - T[:2, 3]) for T in truth.values()) < 0.03
+
+
+def _tiny_bundle(pick_and_place_demo) -> Bundle:
+    from egoshot.data.proliferate import demo_phases
+
+    phases = demo_phases(pick_and_place_demo)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(DiffusionConfig(n_points=64, down_dims=(16, 32), feature_dim=16, step_embed_dim=16))
+    return Bundle(policy=policy, references=phases.references, clouds=phases.clouds,
+                  facing={phases.references[0]: phases.facing}, keyposes=phases.keyposes())
+
+
+def test_executor_reads_no_privileged_state(grape_env, pick_and_place_demo, monkeypatch):
+    """Reset and a few coarse steps never touch the simulator's object poses; actions are finite twists."""
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the executor read privileged simulator state")
+
+    ex = CoarseExecutor(_tiny_bundle(pick_and_place_demo))
+
+    def blind(call, *args):  # the simulator's own success detectors may read the state; the executor not
+        with monkeypatch.context() as m:
+            m.setattr(grape_env, "object_poses", forbidden)
+            m.setattr(grape_env, "body_T", forbidden)
+            return call(*args)
+
+    blind(ex.reset, grape_env)
+    for _ in range(2 * ex.ticks_per_step):
+        a = blind(ex.act, None)
+        assert a.shape == (7,) and np.all(np.isfinite(a))
+        grape_env.step(a)
+    assert set(ex.T_world) == {"cube", "box"}
+
+
+def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
+    """Near the event's pose the executor goes onto it, then closes there and moves to the next phase;
+    far from it, nothing happens even if the policy asks."""
+    bundle = _tiny_bundle(pick_and_place_demo)
+    ex = CoarseExecutor(bundle)
+    key = bundle.keyposes[0]
+    ee = {"T": key @ geo.make_T(p=[0.0, 0.0, -0.5 * KEY_NEAR])}  # within KEY_NEAR, not yet reached
+    ex.env = SimpleNamespace(ee_T=lambda: ee["T"])
+    ex.T_world = {n: np.eye(4) for n in bundle.clouds}
+    ex.phase, ex.closed, ex.servo = 0, False, 0
+    ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]  # the policy asks to close
+    assert ex._at_keyframe(np.eye(4)) and np.allclose(ex.target, key) and not ex.closed
+    ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 0.5 * KEY_REACHED])  # arrived
+    assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
+    ex.phase, ex.closed, ex.servo = 0, False, 0
+    ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
+    ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_NEAR])  # too far: the request is not granted
+    assert not ex._at_keyframe(np.eye(4)) and not ex.closed
