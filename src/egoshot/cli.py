@@ -115,7 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train a coarse diffusion policy from one demo (proliferated) into a bundle")
     tr.add_argument("demo", metavar="DEMO")
-    tr.add_argument("--out", required=True, metavar="BUNDLE", help="output bundle folder (must not exist)")
+    tr.add_argument("--out", required=True, metavar="BUNDLE",
+                    help="output bundle folder: new, or one to --resume, or to replace with --force")
     tr.add_argument("--preset", choices=("quick", "full"), default="quick")
     tr.add_argument("--encoder", choices=("dp3", "pointnet", "none"), default="dp3",
                     help="point-cloud encoder (none: state only, the ablation)")
@@ -126,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="evaluate a bundle in the robot world")
     ev.add_argument("bundle", metavar="BUNDLE")
-    ev.add_argument("--task", type=_task, default=DEFAULT_TASK)
+    ev.add_argument("--task", type=_task, default=None, help="default: the task of the bundle's demo")
     ev.add_argument("--episodes", type=_positive, default=10)
     ev.add_argument("--seed", type=_seed, default=1000,
                     help="episode i uses seed + i (keep them off the training seeds)")
@@ -191,6 +192,13 @@ def cmd_eval(args) -> int:
     from egoshot.sim import make
 
     bundle = Bundle.load(args.bundle)
+    args.task = args.task or bundle.meta.get("task")
+    if args.task is None:
+        raise UserError(f"{args.bundle} does not say which task its demo shows: pass --task")
+    try:
+        _task(args.task)
+    except argparse.ArgumentTypeError as e:
+        raise UserError(f"{args.bundle}: {e}") from None
     env = make(args.task, robot="panda")
     try:
         summary = evaluate(env, CoarseExecutor(bundle, seed=args.seed), args.episodes, args.seed, progress=True,

@@ -96,16 +96,18 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     far from it, nothing happens even if the policy asks."""
     bundle = _tiny_bundle(pick_and_place_demo)
     ex = CoarseExecutor(bundle)
-    key = bundle.keyposes[0]
+    ex.T_world = {n: np.eye(4) for n in bundle.clouds}
+    ex.clouds = {n: torch.from_numpy(c.astype(np.float32)) for n, c in bundle.clouds.items()}
+    ex.phase, ex.closed, ex.servo, ex.still = 0, False, 0, 0
+    key = ex._keypose()
+    assert np.allclose(key[:3, 3], bundle.keyposes[0][:3, 3], atol=0.021) and abs(key[2, 1]) < 1e-9  # level jaws
     ee = {"T": key @ geo.make_T(p=[0.0, 0.0, -0.5 * KEY_NEAR])}  # within KEY_NEAR, not yet reached
     ex.env = SimpleNamespace(ee_T=lambda: ee["T"])
-    ex.T_world = {n: np.eye(4) for n in bundle.clouds}
-    ex.phase, ex.closed, ex.servo = 0, False, 0
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]  # the policy asks to close
     assert ex._at_keyframe(np.eye(4)) and np.allclose(ex.target, key) and not ex.closed
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 0.5 * KEY_REACHED])  # arrived
     assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
-    ex.phase, ex.closed, ex.servo = 0, False, 0
+    ex.phase, ex.closed, ex.servo, ex.still = 0, False, 0, 0
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_NEAR])  # too far: the request is not granted
     assert not ex._at_keyframe(np.eye(4)) and not ex.closed

@@ -25,8 +25,9 @@ def test_phase_references_follow_the_events(demo):
 
 
 def test_episode_is_the_demo_in_each_reference_frame(demo):
-    """Objects placed afresh (no the others where the demo had them): after the approach, every step in its phase's reference frame is
-    the demo's pose there, scaled; the state carries it, and the actions integrate to the next pose."""
+    """The first object placed afresh, the others where the demo had them: after the approach, every step
+    in its phase's reference frame is the demo's pose there, scaled; the state carries it, and the
+    actions integrate to the next pose."""
     config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), turn=0.0, dwell=0)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(0)

@@ -59,7 +59,7 @@ def test_resume_equals_uninterrupted(episodes, tmp_path):
     train(resumed, data, config, tmp_path / "part", resume=True, progress=False)
     for (k, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
         assert torch.equal(a, b), k
-    with pytest.raises(UserError, match="another training config"):
+    with pytest.raises(UserError, match="another training or policy config"):
         train(DiffusionPolicy(SMALL), data, replace(config, lr=1e-3), tmp_path / "part", resume=True, progress=False)
 
 

@@ -28,6 +28,7 @@ from egoshot.data.proliferate import state_vector
 from egoshot.errors import UserError
 from egoshot.perception.registration import register_upright
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
+from egoshot.perception.tracking import PORTABLE_SIZE
 from egoshot.policies.encoders import sample_points
 
 CAMERAS = ("front", "side")
@@ -36,6 +37,7 @@ MAX_SPEED, MAX_ANGULAR_SPEED = 0.5, 2.0  # m/s, rad/s
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
 KEY_NEAR, KEY_REACHED = 0.12, 0.01  # m: from a keyframe's pose, where an event may, and will, happen
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose
+DWELL = 1  # coarse steps still after each gripper event, for the gripper to act
 
 
 def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
@@ -91,12 +93,14 @@ class CoarseExecutor:
         self.env = env
         self.ticks_per_step = max(1, int(round(self.bundle.coarse_dt / env.control_dt)))
         self._locate(env)
-        self.generator = torch.Generator().manual_seed(self.seed)
+        self.episodes = getattr(self, "episodes", -1) + 1
+        self.generator = torch.Generator().manual_seed(self.seed + self.episodes)  # each episode its own noise
         self.phase, self.closed = 0, False
         self.queue: deque = deque()
         self.history: deque = deque(maxlen=self.policy.config.n_obs_steps)
         self.tick = 0
         self.servo = 0  # coarse steps spent going onto a keyframe's pose
+        self.still = 0  # coarse steps left to stay still while the gripper acts
         self.target = env.ee_T()
 
     @property
@@ -118,18 +122,27 @@ class CoarseExecutor:
             raise FloatingPointError("the policy predicted NaN actions")
         # The gripper command is a binary decision sampled as a real number: a majority over the next
         # GRIPPER_VOTE predicted steps keeps one stray sample from closing the hand mid-air.
+        # A change counts from a step that has it, when most of the steps from there agree.
         g = actions[:, 6] > 0.5
-        actions[:, 6] = [np.mean(g[k:k + GRIPPER_VOTE]) > 0.5 for k in range(len(g))]
+        command, votes = self.closed, []
+        for k in range(len(g)):
+            if g[k] != command and np.mean(g[k:k + GRIPPER_VOTE] != command) > 0.5:
+                command = g[k]
+            votes.append(float(command))
+        actions[:, 6] = votes
         self.queue.extend(actions[:self.policy.config.n_action_steps])
 
     def _next_target(self) -> None:
         cloud, state = self._observe()
         self.history.append((cloud, torch.from_numpy(state).float()))
         T_ref = self.T_world[self.reference]
-        if self.keyframes and self._at_keyframe(T_ref):
+        if self.still:  # the gripper is acting: stay on the event's pose
+            self.still -= 1
             return
         if not self.queue:
             self._plan()
+        if self.keyframes and self._at_keyframe(T_ref):
+            return
         a = self.queue.popleft()
         T_ref_ee = np.linalg.inv(T_ref) @ self.env.ee_T()
         self.target = T_ref @ geo.integrate_twist(T_ref_ee, a[:3], a[3:6], self.bundle.coarse_dt)
@@ -142,7 +155,7 @@ class CoarseExecutor:
         act the gripper there.  True while this takes the coarse step."""
         if self.phase >= self.bundle.n_events:
             return False
-        key = T_ref @ self.bundle.keyposes[self.phase]
+        key = T_ref @ self._keypose()
         gap = np.linalg.norm(key[:3, 3] - self.env.ee_T()[:3, 3])
         if self.servo:  # going onto the pose: once there (or after SERVO_STEPS), act the gripper, still
             self.servo += 1
@@ -157,10 +170,30 @@ class CoarseExecutor:
             return True
         return False
 
+    def _keypose(self) -> np.ndarray:
+        """The event's pose in the reference frame.  A pinch on a free-standing object below its middle
+        squeezes it out instead of lifting it, so a close on a portable object is raised to at least
+        half its observed height (the demo's pose is a few mm off: the hand is seen, not measured),
+        and made level."""
+        key = self.bundle.keyposes[self.phase].copy()
+        cloud = self.clouds[self.reference].numpy()
+        if not self.closed and np.ptp(cloud[:, :2], axis=0).max() < PORTABLE_SIZE:
+            key[2, 3] = max(key[2, 3], 0.5 * cloud[:, 2].max())
+            # A hand's pinch may roll; jaws closing on a standing object must close level, or they
+            # squeeze it out: the closing axis (y) is put in the table plane, the approach kept.
+            y = key[:3, 1] - key[2, 1] * np.array([0.0, 0.0, 1.0])
+            if np.linalg.norm(y) > 1e-6:
+                y /= np.linalg.norm(y)
+                z = key[:3, 2] - (key[:3, 2] @ y) * y
+                z /= np.linalg.norm(z)
+                key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+        return key
+
     def _event(self, closed: bool) -> None:
         """The gripper acts: the next phase, with its own reference frame, so plan afresh."""
         self.closed, self.phase = closed, self.phase + 1
         self.queue.clear()
+        self.still = DWELL
 
     def act(self, obs: dict) -> np.ndarray:
         if self.tick % self.ticks_per_step == 0:

@@ -163,7 +163,8 @@ def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases
     times = np.arange(t[0], t[-1] + 1e-9, dt)
     event_t = np.array([e["frame"] / demo.fps for e in demo.events])
     # Each event gets a sample of its own at its time, then `dwell` more, still, with the new command.
-    times = np.sort(np.concatenate([times[~np.isin(np.round(times / dt), np.round(event_t / dt))], event_t]))
+    slot = lambda x: np.round((x - t[0]) / dt)  # noqa: E731 -- the grid sample an event takes the place of
+    times = np.sort(np.concatenate([times[~np.isin(slot(times), slot(event_t))], event_t]))
     G = _interpolate_poses(t, demo.T_obj_gripper, times)
     frames = np.clip(np.round(times * demo.fps).astype(int), 0, demo.n_frames - 1)
     phase = np.searchsorted(event_t, times, side="right")  # events passed (an event's own sample: after it)

@@ -4,7 +4,9 @@ Objects stand on the table, so the search is over the turn about the table norma
 each refined by point-to-point ICP) rather than all rotations; the turn that explains the most of
 both clouds wins.  An object that looks alike under several turns (a cylinder, a sphere) is
 ambiguous: among the turns that fit about as well as the best, the one whose ``facing`` direction
-points most toward ``toward`` (e.g. the robot) is taken, as the person faced it in the demo.
+points most toward ``toward`` (e.g. the robot) is taken, as the person faced it in the demo.  An
+object narrower than SMALL (a grape) shows no usable turn at all, and ICP slides on its partial
+views: it is turned to face ``toward`` and its box is centred on the observed one.
 """
 
 from __future__ import annotations
@@ -69,8 +71,10 @@ def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray
         if np.ptp(model_pts[:, :2], axis=0).max() < SMALL:  # no turn to see: face ``toward``, about the centre
             yaw = np.arctan2(to[1], to[0]) - np.arctan2(facing[1], facing[0])
             R = geo.axis_angle_to_matrix([0.0, 0.0, yaw])
-            c = model_pts.mean(axis=0)
-            T = geo.make_T(R, T[:3, :3] @ c + T[:3, 3] - R @ c)
+            # Partial views make ICP slide on a small object: centre its box on the observed box.
+            c = 0.5 * (model_pts.min(axis=0) + model_pts.max(axis=0))
+            o = 0.5 * (obs_pts.min(axis=0) + obs_pts.max(axis=0))
+            T = geo.make_T(R, [*(o[:2] - (R @ c)[:2]), T[2, 3]])
         elif ambiguous:  # several turns fit: the one facing ``toward``
             def faces(U):
                 d = U[:2, :2] @ np.asarray(facing, float)

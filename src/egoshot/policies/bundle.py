@@ -1,7 +1,7 @@
 """The policy bundle: what ``egoshot train`` writes and ``egoshot eval`` runs.
 
     BUNDLE/
-      bundle.json        phases' reference objects, events, coarse step, configs, training log
+      bundle.json        phases' reference objects, keyposes, coarse step, configs, training log
       objects/NAME.npy   each object's demo cloud in its own frame (found again at execution)
       policy/            config.json + model.safetensors (EMA weights)
       checkpoint/        the latest training state (resume from it with --resume)
@@ -74,13 +74,19 @@ class Bundle:
             raise UserError(f"{path} is {what}: it has no {BUNDLE_FILE}")
         try:
             doc = json.loads((path / BUNDLE_FILE).read_text())
+            if doc.get("format") != "egoshot-bundle" or doc.get("version") != 1:
+                raise ValueError(f"format {doc.get('format')!r} version {doc.get('version')!r}")
             clouds = {n: np.load(path / "objects" / f"{n}.npy") for n in dict.fromkeys(doc["references"])}
-        except (ValueError, KeyError, OSError) as e:
+            keyposes = [np.asarray(T, float).reshape(4, 4) for T in doc["keyposes"]]
+            if len(keyposes) != len(doc["references"]) - 1:
+                raise ValueError(f"{len(keyposes)} keyposes for {len(doc['references'])} phases")
+            facing = {k: np.asarray(v, float) for k, v in doc["facing"].items()}
+            coarse_dt = float(doc["coarse_dt"])
+        except (ValueError, KeyError, TypeError, AttributeError, OSError) as e:
             raise UserError(f"{path} is a corrupt bundle ({e}): train it again") from None
         meta = {k: v for k, v in doc.items() if k not in ("references", "facing", "coarse_dt", "keyposes")}
         return cls(policy=DiffusionPolicy.load(path / "policy"), references=doc["references"], clouds=clouds,
-                   facing={k: np.asarray(v) for k, v in doc["facing"].items()}, coarse_dt=doc["coarse_dt"],
-                   keyposes=[np.asarray(T) for T in doc["keyposes"]], meta=meta)
+                   facing=facing, coarse_dt=coarse_dt, keyposes=keyposes, meta=meta)
 
 
 def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", seed: int = 0,
@@ -93,20 +99,22 @@ def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", 
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
     out = Path(out)
-    if out.exists() and not resume:
-        if not force:
-            raise UserError(f"{out} already exists: choose another --out, pass --resume to continue its "
-                            "training, or --force to start it afresh")
-        shutil.rmtree(out)
+    if out.exists() and not resume and not force:
+        raise UserError(f"{out} already exists: choose another --out, pass --resume to continue its "
+                        "training, or --force to start it afresh")
     if resume and not (out / CHECKPOINT).is_dir():
         raise UserError(f"nothing to resume in {out}: it has no {CHECKPOINT}/ (train without --resume)")
-    check_writable_folder(out)
-    demo = Demo.load(demo_path)
     t0 = time.perf_counter()
+    demo = Demo.load(demo_path)  # before touching out: a wrong demo path must not cost the old bundle
     prolif = proliferation or ProliferationConfig(seed=seed)
     train_config = replace(train_config or PRESETS[preset], seed=seed)
-    episodes = proliferate(demo, prolif, progress=progress)
     phases = demo_phases(demo, prolif.dt, prolif.dwell)
+    episodes = proliferate(demo, prolif, progress=progress)
+    if out.exists() and not resume:
+        if not out.is_dir():
+            raise UserError(f"{out} is a file, not a bundle folder: choose another --out")
+        shutil.rmtree(out)
+    check_writable_folder(out)
     torch.manual_seed(seed)
     policy = DiffusionPolicy(replace(policy_config or DiffusionConfig(), encoder=encoder, n_points=prolif.n_points))
     data = WindowDataset(episodes, policy.config.n_obs_steps, policy.config.horizon)

@@ -1,9 +1,9 @@
 """Training a diffusion policy on episodes: observation/action windows, AdamW with a cosine schedule,
 EMA weights, atomic checkpoints and a resume that continues exactly where the run stopped.
 
-Every source of randomness -- the initial weights, the batches, the diffusion noise -- comes from
-generators seeded by ``TrainConfig.seed`` and saved in each checkpoint, so a run interrupted and
-resumed gives the same weights as one that was not.
+The batches and the diffusion noise come from generators seeded by ``TrainConfig.seed`` whose states
+are saved in each checkpoint (with the weights, optimiser, schedule and EMA), so a run interrupted
+and resumed gives the same weights as one that was not; the caller seeds the initial weights.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from egoshot.errors import UserError
-from egoshot.io import atomic_folder
+from egoshot.io import atomic_path
 from egoshot.policies.diffusion.modeling import DiffusionPolicy
 
 CHECKPOINT = "checkpoint"  # the latest checkpoint's folder inside the training folder
@@ -118,25 +118,28 @@ def train(policy: DiffusionPolicy, data: WindowDataset, config: TrainConfig, out
     schedule = get_cosine_schedule_with_warmup(optimizer, config.warmup_steps, config.steps)
     ema = EMAModel(policy.parameters(), decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
     log = {"loss": [], "seconds": 0.0}
-    step = 0
+    step, running = 0, None
     if resume:
         if not (ckpt / "training.pt").is_file():
             raise UserError(f"nothing to resume: {ckpt} has no checkpoint (train without --resume)")
-        saved = torch.load(ckpt / "training.pt", weights_only=False)
-        if saved["config"] != asdict(config):
-            raise UserError(f"{ckpt} was written with another training config: resume with the same preset "
-                            "and seed, or start afresh with --force")
+        try:
+            saved = torch.load(ckpt / "training.pt", weights_only=False)
+        except Exception as e:  # truncated or not a checkpoint: torch raises many kinds
+            raise UserError(f"{ckpt / 'training.pt'} is corrupt ({type(e).__name__}): start afresh with "
+                            "--force") from None
+        if saved["config"] != asdict(config) or saved.get("policy_config") != policy.config.to_dict():
+            raise UserError(f"{ckpt} was written with another training or policy config: resume with the same "
+                            "preset, encoder and seed, or start afresh with --force")
         policy.load_state_dict(saved["policy"])
         optimizer.load_state_dict(saved["optimizer"])
         schedule.load_state_dict(saved["schedule"])
         ema.load_state_dict(saved["ema"])
         batches.set_state(saved["batches"])
         noise.set_state(saved["noise"])
-        step, log = saved["step"], saved["log"]
+        step, log, running = saved["step"], saved["log"], saved["running"]
     policy.train()
     t0 = time.perf_counter() - log["seconds"]
     bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=not progress, leave=False)
-    running = None
     while step < config.steps:
         loss = policy.compute_loss(data.sample(config.batch_size, batches), generator=noise)
         optimizer.zero_grad(set_to_none=True)
@@ -152,12 +155,15 @@ def train(policy: DiffusionPolicy, data: WindowDataset, config: TrainConfig, out
         bar.update()
         if step % config.checkpoint_every == 0 or step == config.steps:
             log["seconds"] = time.perf_counter() - t0
-            with atomic_folder(ckpt, force=True) as tmp:
+            ckpt.mkdir(parents=True, exist_ok=True)
+            with atomic_path(ckpt / "training.pt") as tmp:  # replaced in one rename: never half written
                 torch.save({"policy": policy.state_dict(), "optimizer": optimizer.state_dict(),
                             "schedule": schedule.state_dict(), "ema": ema.state_dict(),
                             "batches": batches.get_state(), "noise": noise.get_state(), "step": step,
-                            "log": log, "config": asdict(config)}, tmp / "training.pt")
-                (tmp / "step.json").write_text(json.dumps({"step": step, "of": config.steps}))
+                            "log": log, "running": running, "config": asdict(config),
+                            "policy_config": policy.config.to_dict()}, tmp)
+            with atomic_path(ckpt / "step.json") as tmp:
+                tmp.write_text(json.dumps({"step": step, "of": config.steps}))
         if stop_after is not None and step >= stop_after:
             bar.close()
             return log
