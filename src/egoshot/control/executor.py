@@ -33,7 +33,7 @@ from egoshot.policies.encoders import sample_points
 
 CAMERAS = ("front", "side")
 GAIN, ROT_GAIN = 6.0, 5.0  # 1/s: the proportional tracking of a coarse target
-MAX_SPEED, MAX_ANGULAR_SPEED = 0.5, 2.0  # m/s, rad/s
+MAX_SPEED, MAX_ANGULAR_SPEED = 0.25, 1.5  # m/s, rad/s: a held object slips out of faster, jerkier moves
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
 KEY_NEAR, KEY_REACHED = 0.12, 0.01  # m: from a keyframe's pose, where an event may, and will, happen
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose
