@@ -1,5 +1,6 @@
 """The coarse executor: the robot finds the objects with its own cameras, and acts at keyframes."""
 
+from collections import deque
 from types import SimpleNamespace
 
 import numpy as np
@@ -111,3 +112,14 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_NEAR])  # too far: the request is not granted
     assert not ex._at_keyframe(np.eye(4)) and not ex.closed
+
+
+def test_nan_prediction_holds_the_arm(pick_and_place_demo):
+    """A policy that predicts NaN makes the executor stay where it is, not raise or move."""
+    bundle = _tiny_bundle(pick_and_place_demo)
+    ex = CoarseExecutor(bundle)
+    ex.policy.predict_action = lambda *a, **k: torch.full((1, 16, 7), float("nan"))
+    ex.closed, ex.phase, ex.queue, ex.nan_plans, ex.generator = False, 0, deque(), 0, None
+    ex.history = deque([(torch.zeros(64, 3), torch.zeros(11))], maxlen=2)
+    ex._plan()
+    assert ex.nan_plans == 1 and len(ex.queue) == 1 and np.all(ex.queue[0] == 0)

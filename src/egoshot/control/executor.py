@@ -101,6 +101,7 @@ class CoarseExecutor:
         self.tick = 0
         self.servo = 0  # coarse steps spent going onto a keyframe's pose
         self.still = 0  # coarse steps left to stay still while the gripper acts
+        self.nan_plans = 0  # predictions refused for NaN
         self.target = env.ee_T()
 
     @property
@@ -118,11 +119,15 @@ class CoarseExecutor:
         points = torch.stack([c for c, _ in self.history])[None]
         states = torch.stack([s for _, s in self.history])[None]
         actions = self.policy.predict_action(points, states, generator=self.generator)[0].numpy()
-        if not np.all(np.isfinite(actions)):
-            raise FloatingPointError("the policy predicted NaN actions")
-        # The gripper command is a binary decision sampled as a real number: a majority over the next
-        # GRIPPER_VOTE predicted steps keeps one stray sample from closing the hand mid-air.
-        # A change counts from a step that has it, when most of the steps from there agree.
+        if not np.all(np.isfinite(actions)):  # NaN guard: stay where the arm is, and plan again next step
+            self.nan_plans += 1
+            still = np.zeros(7)
+            still[6] = float(self.closed)
+            self.queue.append(still)
+            return
+        # The gripper command is a binary decision sampled as a real number: a change counts from a
+        # predicted step that has it, when most of the GRIPPER_VOTE steps from there agree, so one
+        # stray sample does not close the hand mid-air.
         g = actions[:, 6] > 0.5
         command, votes = self.closed, []
         for k in range(len(g)):
