@@ -186,8 +186,6 @@ def cmd_train(args) -> int:
 
 def cmd_eval(args) -> int:
     from egoshot.control.executor import CoarseExecutor
-    from egoshot.evaluation import evaluate
-    from egoshot.evaluation.metrics import format_table
     from egoshot.policies.bundle import Bundle
     from egoshot.sim import make
 
@@ -200,12 +198,20 @@ def cmd_eval(args) -> int:
     except argparse.ArgumentTypeError as e:
         raise UserError(f"{args.bundle}: {e}") from None
     env = make(args.task, robot="panda")
+    return _evaluate_and_report(env, CoarseExecutor(bundle, seed=args.seed), args,
+                                f"{args.task}: bundle {args.bundle}", variants=list(env.task.variants))
+
+
+def _evaluate_and_report(env, policy, args, title: str, variants: list[str] | None = None) -> int:
+    """Evaluate ``policy`` for args.episodes from args.seed, print the table (and with --json the JSON)."""
+    from egoshot.evaluation import evaluate
+    from egoshot.evaluation.metrics import format_table
+
     try:
-        summary = evaluate(env, CoarseExecutor(bundle, seed=args.seed), args.episodes, args.seed, progress=True,
-                           variants=list(env.task.variants))
+        summary = evaluate(env, policy, args.episodes, args.seed, progress=True, variants=variants)
     finally:
         env.close()
-    print(f"{args.task}: bundle {args.bundle}, {args.episodes} episodes from seed {args.seed}")
+    print(f"{title}, {args.episodes} episodes from seed {args.seed}")
     print(format_table(summary))
     if args.json:
         print(json.dumps(summary))
@@ -293,21 +299,11 @@ def cmd_tasks(args) -> int:
 
 
 def cmd_sim_experts(args) -> int:
-    from egoshot.evaluation import evaluate
-    from egoshot.evaluation.metrics import format_table
     from egoshot.sim import make
     from egoshot.sim.expert import ScriptedExpert
 
     env = make(args.task, robot=args.robot)
-    try:
-        summary = evaluate(env, ScriptedExpert(), args.episodes, args.seed, progress=True)
-    finally:
-        env.close()
-    print(f"{args.task} scripted expert, robot {args.robot}, {args.episodes} episodes from seed {args.seed}")
-    print(format_table(summary))
-    if args.json:
-        print(json.dumps(summary))
-    return 0
+    return _evaluate_and_report(env, ScriptedExpert(), args, f"{args.task} scripted expert, robot {args.robot}")
 
 
 def cmd_sim_render(args) -> int:
