@@ -7,7 +7,7 @@ import pytest
 
 from egoshot import geometry as geo
 from egoshot.data.proliferate import (STATE_DIM, ProliferationConfig, demo_phases, make_episode, own_clouds,
-                                      phase_references, proliferate)
+                                      phase_references, poses_in_main, proliferate)
 from egoshot.errors import UserError
 
 @pytest.fixture(scope="module")
@@ -17,7 +17,7 @@ def demo(pick_and_place_demo):
 
 def test_phase_references_follow_the_events(demo):
     """Approach the cube, carry it relative to the box it is put on, retreat from the box."""
-    assert phase_references(demo, own_clouds(demo)) == ["cube", "box", "box"]
+    assert phase_references(demo, own_clouds(demo), poses_in_main(demo)) == ["cube", "box", "box"]
     phases = demo_phases(demo)
     assert np.allclose(phases.facing, [0.0, 1.0], atol=1e-6)  # the person stood along +y
     assert np.allclose(np.ptp(phases.clouds["box"], axis=0), 0.20)  # own frame: centred on its origin

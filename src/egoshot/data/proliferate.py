@@ -111,32 +111,34 @@ def own_clouds(demo: Demo) -> dict[str, np.ndarray]:
     return out
 
 
-def _T_main(demo: Demo, name: str) -> np.ndarray:
-    """(N, 4, 4) object ``name`` in the interactive object's frame per recording frame, gaps filled
-    from the nearest tracked frame."""
-    if name == demo.objects[0]:
-        return np.broadcast_to(np.eye(4), (demo.n_frames, 4, 4)).copy()
-    T = demo.T_obj_other[name]
-    ok = np.flatnonzero(np.isfinite(T[:, 0, 0]))
-    if not len(ok):
-        raise UserError(f"object {name} of the demo was never tracked: re-extract the demo")
-    nearest = ok[np.abs(np.arange(len(T))[:, None] - ok[None]).argmin(axis=1)]
-    return T[nearest]
+def poses_in_main(demo: Demo) -> dict[str, np.ndarray]:
+    """Per object, (N, 4, 4): its pose in the interactive object's frame at every recording frame,
+    gaps filled from the nearest tracked frame."""
+    out = {demo.objects[0]: np.broadcast_to(np.eye(4), (demo.n_frames, 4, 4)).copy()}
+    for name in demo.objects[1:]:
+        T = demo.T_obj_other[name]
+        ok = np.flatnonzero(np.isfinite(T[:, 0, 0]))
+        if not len(ok):
+            raise UserError(f"object {name} of the demo was never tracked: re-extract the demo")
+        out[name] = T[ok[np.abs(np.arange(len(T))[:, None] - ok[None]).argmin(axis=1)]]
+    return out
 
 
-def _moved(demo: Demo, name: str, frames: tuple[int, int], clouds: dict[str, np.ndarray]) -> bool:
+def _moved(demo: Demo, name: str, frames: tuple[int, int], clouds: dict[str, np.ndarray],
+           T_main: dict[str, np.ndarray]) -> bool:
     """Whether object ``name`` moved between two frames, relative to the largest other object (the
     furniture stays put): a carried object did, a drawer's handle or a dial's knob did not, much."""
     others = [o for o in demo.objects if o != name]
     if not others:
         return False
     base = max(others, key=lambda o: np.ptp(clouds[o][:, :2], axis=0).max())
-    a, b = (np.linalg.inv(_T_main(demo, base)[f]) @ _T_main(demo, name)[f] for f in frames)
+    a, b = (np.linalg.inv(T_main[base][f]) @ T_main[name][f] for f in frames)
     return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) > CARRIED)
 
 
-def phase_references(demo: Demo, clouds: dict[str, np.ndarray]) -> list[str]:
-    """The reference object of each phase (len(events) + 1), as the module docstring says."""
+def phase_references(demo: Demo, clouds: dict[str, np.ndarray], T_main: dict[str, np.ndarray]) -> list[str]:
+    """The reference object of each phase (len(events) + 1), as the module docstring says; ``T_main``
+    from ``poses_in_main``."""
     refs, closed_at = [], {}
     for e in demo.events:
         name, at = e["object"], min(e["frame"], demo.n_frames - 1)
@@ -145,20 +147,21 @@ def phase_references(demo: Demo, clouds: dict[str, np.ndarray]) -> list[str]:
             refs.append(name)
             continue
         portable = np.ptp(clouds[name][:, :2], axis=0).max() < PORTABLE_SIZE
-        if not (portable and _moved(demo, name, (closed_at.get(name, 0), at), clouds)):
+        if not (portable and _moved(demo, name, (closed_at.get(name, 0), at), clouds, T_main)):
             refs.append(name)  # a fixed object pulled or turned, or nothing carried
             continue
         # A carried object let go: the reference is what it was put on (the nearest other object).
-        centre = _T_main(demo, name)[at] @ np.append(clouds[name].mean(axis=0), 1.0)
+        centre = T_main[name][at] @ np.append(clouds[name].mean(axis=0), 1.0)
         others = [o for o in demo.objects if o != name]
         refs.append(min(others, key=lambda o: np.linalg.norm(
-            geo.transform_points(_T_main(demo, o)[at], clouds[o]).mean(axis=0) - centre[:3])))
+            geo.transform_points(T_main[o][at], clouds[o]).mean(axis=0) - centre[:3])))
     return refs + [refs[-1] if refs else demo.objects[0]]
 
 
 def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases:
     clouds = own_clouds(demo)
-    refs = phase_references(demo, clouds)
+    T_main = poses_in_main(demo)
+    refs = phase_references(demo, clouds, T_main)
     t = demo.timestamps
     times = np.arange(t[0], t[-1] + 1e-9, dt)
     event_t = np.array([e["frame"] / demo.fps for e in demo.events])
@@ -171,14 +174,14 @@ def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases
     closed = np.array([_closed_after(demo.events[:k]) for k in phase])
     idx = np.concatenate([[i] * (1 + dwell * (i > 0 and phase[i] != phase[i - 1])) for i in range(len(times))])
     first = frames[0]
-    T_first = {o: np.linalg.inv(_T_main(demo, refs[0])[first]) @ _T_main(demo, o)[first] for o in demo.objects}
+    T_first = {o: np.linalg.inv(T_main[refs[0]][first]) @ T_main[o][first] for o in demo.objects}
     facing = np.array([1.0, 0.0])
     ref = int(demo.meta.get("reference_frame", demo.frames[0]))
     if np.isfinite(demo.T_cam_obj[ref]).all():  # the person's camera, seen from the first reference object
-        T_r0_cam = np.linalg.inv(demo.T_cam_obj[ref] @ _T_main(demo, refs[0])[ref])
+        T_r0_cam = np.linalg.inv(demo.T_cam_obj[ref] @ T_main[refs[0]][ref])
         if np.linalg.norm(T_r0_cam[:2, 3]) > 1e-6:
             facing = T_r0_cam[:2, 3] / np.linalg.norm(T_r0_cam[:2, 3])
-    others = {o: _T_main(demo, o)[frames][idx] for o in demo.objects}
+    others = {o: T_main[o][frames][idx] for o in demo.objects}
     return DemoPhases(references=refs, clouds=clouds, T_obj_gripper=G[idx], T_obj_other=others, closed=closed[idx],
                       phase=phase[idx], T_first_other=T_first, facing=facing)
 
