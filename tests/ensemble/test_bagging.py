@@ -1,0 +1,115 @@
+"""Contrastive morphology bagging: the encoder's loss, the weights, the composition."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from egoshot.ensemble.bagging import Ensemble, bagging_weights, compose
+from egoshot.ensemble.morphology import MorphologyConfig, MorphologyEncoder, augment, nt_xent, train_morphology
+from egoshot.policies.diffusion.configuration import DiffusionConfig
+from egoshot.policies.diffusion.modeling import DiffusionPolicy
+
+
+def shape_cloud(kind: str, size: float, rng: np.random.Generator, n: int = 600) -> np.ndarray:
+    """Surface points of a box, a cylinder or a sphere standing on the table (z from 0)."""
+    if kind == "box":
+        p = rng.uniform(-1, 1, (n, 3))
+        axis = rng.integers(0, 3, n)
+        p[np.arange(n), axis] = np.sign(p[np.arange(n), axis])
+        p *= [size, 0.5 * size, 0.7 * size]
+    elif kind == "cylinder":
+        a, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(-1, 1, n)
+        p = np.stack([0.4 * size * np.cos(a), 0.4 * size * np.sin(a), 1.5 * size * z], axis=1)
+    else:
+        p = rng.normal(size=(n, 3))
+        p = size * p / np.linalg.norm(p, axis=1, keepdims=True)
+    return (p - [0, 0, p[:, 2].min()]).astype(np.float32)
+
+
+def test_nt_xent_matches_the_formula():
+    g = torch.Generator().manual_seed(0)
+    z1, z2 = torch.randn(3, 5, generator=g), torch.randn(3, 5, generator=g)
+    z = F.normalize(torch.cat([z1, z2]), dim=-1)
+    tau, n, total = 0.5, 3, 0.0
+    for i in range(2 * n):
+        j = (i + n) % (2 * n)
+        denom = sum(math.exp(float(z[i] @ z[k]) / tau) for k in range(2 * n) if k != i)
+        total += -math.log(math.exp(float(z[i] @ z[j]) / tau) / denom)
+    assert nt_xent(z1, z2, tau).item() == pytest.approx(total / (2 * n), rel=1e-5)
+    assert nt_xent(z1, z1, 0.1) < nt_xent(z1, -z1, 0.1)  # matched views score better
+
+
+def test_augment_keeps_the_table_below_and_changes_the_view():
+    cloud = torch.from_numpy(shape_cloud("box", 0.05, np.random.default_rng(0)))[None]
+    view = augment(cloud, MorphologyConfig(), torch.Generator().manual_seed(1))
+    assert view.shape == cloud.shape and not torch.allclose(view, cloud)
+    assert view[..., 2].min() > -0.01  # z is scaled and jittered, never flipped
+
+
+def test_trained_encoder_tells_shapes_apart():
+    rng = np.random.default_rng(0)
+    kinds = ("box", "cylinder", "sphere")
+    clouds = [shape_cloud(k, s, rng) for k in kinds for s in (0.03, 0.04, 0.05, 0.06)]
+    config = MorphologyConfig(steps=150, batch_size=12, n_points=128)
+    encoder, losses = train_morphology(clouds, config)
+    assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:20])
+    # New samples of the shapes: each is most like its own kind's prototype.
+    protos = torch.stack([encoder.embed([shape_cloud(k, 0.045, rng)])[0] for k in kinds])
+    right = 0
+    for i, k in enumerate(kinds):
+        for s in (0.035, 0.055):
+            w = bagging_weights(encoder.embed(shape_cloud(k, s, rng))[0], protos, config.temperature)
+            right += int(torch.argmax(w)) == i
+    assert right >= 5  # of 6
+
+
+def test_encoder_round_trips(tmp_path):
+    encoder = MorphologyEncoder(MorphologyConfig(n_points=64))
+    cloud = shape_cloud("sphere", 0.03, np.random.default_rng(0))
+    encoder.save(tmp_path / "m")
+    again = MorphologyEncoder.load(tmp_path / "m")
+    assert torch.allclose(encoder.embed(cloud), again.embed(cloud))
+
+
+def test_weights_are_a_softmax_of_cosine_similarities():
+    protos = torch.tensor([[1.0, 0.0], [0.0, 2.0], [-1.0, -1.0]])
+    observed = torch.tensor([3.0, 1.0])
+    cos = torch.tensor([3 / math.sqrt(10), 1 / math.sqrt(10), -4 / math.sqrt(20)])
+    w = bagging_weights(observed, protos, 0.1)
+    assert torch.allclose(w, torch.exp(cos / 0.1) / torch.exp(cos / 0.1).sum())
+    assert w.sum().item() == pytest.approx(1.0) and int(torch.argmax(w)) == 0
+
+
+def test_composition_is_a_weighted_vector_sum_with_the_top_members_rotation():
+    actions = torch.zeros(2, 4, 7)
+    actions[0, :, :3] = torch.tensor([0.1, 0.0, 0.0])
+    actions[1, :, :3] = torch.tensor([0.0, 0.2, 0.0])
+    actions[0, :, 3:6], actions[1, :, 3:6] = 1.0, -1.0
+    actions[1, :, 6] = 1.0
+    out = compose(actions, torch.tensor([0.25, 0.75]))
+    assert torch.allclose(out[:, :3], torch.tensor([0.025, 0.15, 0.0]).expand(4, 3))
+    assert torch.all(out[:, 3:6] == -1.0) and torch.all(out[:, 6] == 1.0)  # member 1 weighs most
+
+
+def test_ensemble_recomputes_the_weights_every_step():
+    torch.manual_seed(0)
+    config = DiffusionConfig(down_dims=(16, 32), n_points=64)
+    policies = [DiffusionPolicy(config) for _ in range(2)]
+    for p in policies:
+        p.fit_normalizers(torch.rand(10, 3), torch.rand(10, config.state_dim), torch.rand(10, 7))
+    encoder = MorphologyEncoder(MorphologyConfig(n_points=64))
+    rng = np.random.default_rng(0)
+    box, ball = shape_cloud("box", 0.05, rng, 64), shape_cloud("sphere", 0.03, rng, 64)
+    ensemble = Ensemble(policies, encoder.embed([box, ball]), encoder)
+    state = torch.zeros(1, 2, config.state_dim)
+    seen = []
+    for cloud in (box, ball):
+        points = torch.from_numpy(cloud)[None, None].expand(1, 2, -1, -1)
+        out = ensemble.predict_action(points, state, generator=torch.Generator().manual_seed(0))
+        assert out.shape == (1, config.horizon, 7)
+        seen.append(ensemble.last_weights)
+        assert torch.allclose(ensemble.last_weights, ensemble.weights(cloud))
+    assert seen[0][0] > seen[0][1] and seen[1][1] > seen[1][0]  # each cloud favours its own prototype
