@@ -68,7 +68,7 @@ def _tiny_bundle(pick_and_place_demo) -> Bundle:
     torch.manual_seed(0)
     policy = DiffusionPolicy(DiffusionConfig(n_points=64, down_dims=(16, 32), feature_dim=16, step_embed_dim=16))
     return Bundle(policy=policy, references=phases.references, clouds=phases.clouds,
-                  facing={phases.references[0]: phases.facing}, keyposes=phases.keyposes())
+                  facing=phases.facing, keyposes=phases.keyposes())
 
 
 def test_executor_reads_no_privileged_state(grape_env, pick_and_place_demo, monkeypatch):
@@ -123,3 +123,46 @@ def test_nan_prediction_holds_the_arm(pick_and_place_demo):
     ex.history = deque([(torch.zeros(64, 3), torch.zeros(11))], maxlen=2)
     ex._plan()
     assert ex.nan_plans == 1 and len(ex.queue) == 1 and np.all(ex.queue[0] == 0)
+
+
+def _guard_case():
+    from egoshot.control.safety import ArmGuard
+
+    guard = ArmGuard(0.05)
+    T = np.eye(4)
+    T[:3, 3] = [0.4, 0.0, 0.3]
+    target = T.copy()
+    target[:3, 3] += [0.1, 0.0, 0.0]
+    return guard, T, target
+
+
+def test_guard_caps_speed_and_keeps_the_target_in_the_workspace():
+    guard, T, target = _guard_case()
+    far = target.copy()
+    far[:3, 3] = [2.0, 0.0, -1.0]  # beyond the box and under the table
+    a = guard.command(T, far, 1.0)
+    assert np.linalg.norm(a[:3]) == pytest.approx(guard.limits.max_speed) and a[6] == 1.0
+    goal = np.clip(far[:3, 3], *guard.limits.workspace)
+    assert np.allclose(a[:3] / np.linalg.norm(a[:3]), (goal - T[:3, 3]) / np.linalg.norm(goal - T[:3, 3]))
+
+
+def test_watchdog_stops_the_arm_when_targets_stop_arriving():
+    from egoshot.control.safety import WATCHDOG
+
+    guard, T, target = _guard_case()
+    assert np.linalg.norm(guard.command(T, target, 0.0)[:3]) > 0
+    for _ in range(WATCHDOG):  # the last target still holds for WATCHDOG missed steps
+        assert np.linalg.norm(guard.command(T, None, 0.0)[:3]) > 0
+    a = guard.command(T, None, 0.0)
+    assert np.all(a[:6] == 0.0) and guard.stopped == "watchdog"
+    assert np.linalg.norm(guard.command(T, target, 0.0)[:3]) > 0  # a fresh target moves it again
+
+
+def test_non_finite_target_stops_the_arm_at_once():
+    guard, T, target = _guard_case()
+    guard.command(T, target, 1.0)
+    bad = target.copy()
+    bad[0, 3] = np.nan
+    a = guard.command(T, bad, 1.0)
+    assert np.all(a[:6] == 0.0) and a[6] == 1.0 and guard.stopped == "non-finite target"
+    assert np.all(guard.command(T, None, 1.0)[:6] == 0.0)  # and stays stopped until a finite target comes

@@ -7,8 +7,8 @@ privileged simulator state is read.  Then, every coarse step, the policy sees th
 reference object (its observed cloud in its frame) and the robot state in that frame, and predicts
 ``horizon`` actions, of which ``n_action_steps`` are executed -- fewer when the gripper command changes,
 since the phase and with it the reference frame change then.  Each action becomes an end-effector
-target (the current pose moved by v dt, w dt in the reference frame), which a proportional
-controller tracks at the robot's control rate.
+target (the current pose moved by v dt, w dt in the reference frame), which ``ArmGuard`` tracks at
+the robot's control rate, within the safety limits.
 
 The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
 of the event's pose in the reference frame, when the policy asks for the event (or within
@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from egoshot import geometry as geo
+from egoshot.control.safety import ArmGuard, Limits
 from egoshot.data.proliferate import state_vector
 from egoshot.errors import UserError
 from egoshot.perception.registration import register_upright
@@ -32,8 +33,6 @@ from egoshot.perception.tracking import PORTABLE_SIZE
 from egoshot.policies.encoders import sample_points
 
 CAMERAS = ("front", "side")
-GAIN, ROT_GAIN = 6.0, 5.0  # 1/s: the proportional tracking of a coarse target
-MAX_SPEED, MAX_ANGULAR_SPEED = 0.25, 1.5  # m/s, rad/s: a held object slips out of faster, jerkier moves
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
 KEY_NEAR, KEY_REACHED = 0.12, 0.01  # m: from a keyframe's pose, where an event may, and will, happen
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose
@@ -61,8 +60,9 @@ def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
 class CoarseExecutor:
     """A bundle behind the evaluation's policy interface: ``reset(env)``, then ``act(obs)`` each step."""
 
-    def __init__(self, bundle, seed: int = 0, name: str | None = None, keyframes: bool = True):
-        self.bundle, self.keyframes = bundle, keyframes
+    def __init__(self, bundle, seed: int = 0, name: str | None = None, keyframes: bool = True,
+                 limits: Limits = Limits()):
+        self.bundle, self.keyframes, self.limits = bundle, keyframes, limits
         self.policy = bundle.policy
         self.name = name or f"egoshot-{bundle.policy.config.encoder}"
         self.seed = seed
@@ -103,6 +103,7 @@ class CoarseExecutor:
         self.still = 0  # coarse steps left to stay still while the gripper acts
         self.nan_plans = 0  # predictions refused for NaN
         self.target = env.ee_T()
+        self.guard = ArmGuard(env.control_dt, self.limits)
 
     @property
     def reference(self) -> str:
@@ -204,17 +205,9 @@ class CoarseExecutor:
         if self.tick % self.ticks_per_step == 0:
             self._next_target()
         self.tick += 1
-        T = self.env.ee_T()
-        v = _clip(GAIN * (self.target[:3, 3] - T[:3, 3]), MAX_SPEED)
-        w = _clip(ROT_GAIN * geo.matrix_to_axis_angle(self.target[:3, :3] @ T[:3, :3].T), MAX_ANGULAR_SPEED)
-        return np.concatenate([v, w, [float(self.closed)]])
+        return self.guard.command(self.env.ee_T(), self.target, float(self.closed))
 
 
 def _similar_size(model: np.ndarray, observed: np.ndarray, ratio: float = 1.8) -> bool:
     a, b = np.ptp(model[:, :2], axis=0).max(), np.ptp(observed[:, :2], axis=0).max()
     return 1 / ratio < b / max(a, 1e-6) < ratio
-
-
-def _clip(x: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(x)
-    return x * (limit / n) if n > limit else x
