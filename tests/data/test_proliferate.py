@@ -19,16 +19,17 @@ def test_phase_references_follow_the_events(demo):
     """Approach the cube, carry it relative to the box it is put on, retreat from the box."""
     assert phase_references(demo, own_clouds(demo), poses_in_main(demo)) == ["cube", "box", "box"]
     phases = demo_phases(demo)
-    assert np.allclose(phases.facing, [0.0, 1.0], atol=1e-6)  # the person stood along +y
+    assert np.allclose(phases.facing["cube"], [0.0, 1.0], atol=1e-6)  # the person stood along +y
+    assert phases.facing["box"][1] > 0.95  # and, seen from the box, nearly so
     assert np.allclose(np.ptp(phases.clouds["box"], axis=0), 0.20)  # own frame: centred on its origin
     assert abs(phases.clouds["box"][:, :2].mean(axis=0)).max() < 1e-9
 
 
 def test_episode_is_the_demo_in_each_reference_frame(demo):
-    """The first object placed afresh, the others where the demo had them: after the approach, every step
-    in its phase's reference frame is the demo's pose there, scaled; the state carries it, and the
-    actions integrate to the next pose."""
-    config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), turn=0.0, dwell=0)
+    """The first object placed afresh: after the approach, every step of its phase is the demo's pose in
+    its frame, scaled; the state carries it, and the actions integrate to the next pose, in every phase.
+    Every object faces the robot's base as it faced the person."""
+    config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), dwell=0, max_speed=np.inf, max_angular_speed=np.inf)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(0)
     episodes = [e for e in (make_episode(phases, config, rng) for _ in range(10)) if e is not None]
@@ -36,6 +37,8 @@ def test_episode_is_the_demo_in_each_reference_frame(demo):
     for ep in episodes:
         demo_part = slice(ep.demo_start, None)
         for j, k in zip(range(ep.demo_start, len(ep.state)), phases.phase):
+            if k > 0:
+                break
             T = np.linalg.inv(ep.T_world_obj[phases.references[k]]) @ ep.T_world_ee[j]
             expected = phases.T_ref_gripper[j - ep.demo_start].copy()
             expected[:3, 3] *= ep.scale
@@ -46,16 +49,16 @@ def test_episode_is_the_demo_in_each_reference_frame(demo):
             T_inv = np.linalg.inv(ep.T_world_obj[ref])
             nxt = geo.integrate_twist(T_inv @ ep.T_world_ee[j], ep.action[j, :3], ep.action[j, 3:6], config.dt)
             assert np.allclose(nxt, T_inv @ ep.T_world_ee[j + 1], atol=1e-6)
-        # The cube stands in front of the robot, its person-side toward the robot's base.
-        T_cube = ep.T_world_obj["cube"]
-        to_base = -T_cube[:2, 3] / np.linalg.norm(T_cube[:2, 3])
-        assert T_cube[:2, :2] @ phases.facing @ to_base > np.cos(config.facing + config.bearing) - 1e-6
+        for name, T in ep.T_world_obj.items():  # its person-side toward the robot's base
+            to_base = -T[:2, 3] / np.linalg.norm(T[:2, 3])
+            assert T[:2, :2] @ phases.facing[name] @ to_base > np.cos(config.facing) - 1e-6
 
 
 def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
-    """With the box swung around the cube, moved and turned, each phase's second half is still exactly the demo's motion
-    relative to its reference (the first half bends from where the previous phase ended)."""
-    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0))
+    """With the box swung around the cube, moved and turned toward the robot, each phase's second half
+    is still exactly the demo's motion relative to its reference (the first half bends from where the
+    previous phase ended)."""
+    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=np.inf, max_angular_speed=np.inf)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(1)
     ep = next(e for e in (make_episode(phases, config, rng) for _ in range(20)) if e is not None)
@@ -64,6 +67,24 @@ def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
         for i in idx[len(idx) // 2 + 1:]:
             T = np.linalg.inv(ep.T_world_obj[ref]) @ ep.T_world_ee[ep.demo_start + i]
             assert np.allclose(T, phases.T_ref_gripper[i], atol=1e-9)
+
+
+def test_episodes_keep_to_the_robots_pace_along_the_demos_path(demo):
+    """Fast demo moves are split into steps the arm can follow; the path still passes every demo pose."""
+    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=0.1, max_angular_speed=0.5, approach_speed=0.05)
+    fast = replace(config, max_speed=np.inf, max_angular_speed=np.inf)
+    phases = demo_phases(demo, config.dt, config.dwell)
+    seed = next(i for i in range(50) if make_episode(phases, config, np.random.default_rng(i)) is not None)
+    slow_ep = make_episode(phases, config, np.random.default_rng(seed))
+    fast_ep = make_episode(phases, fast, np.random.default_rng(seed))  # the same draw, not retimed
+    assert np.linalg.norm(slow_ep.action[:, :3], axis=1).max() <= config.max_speed + 1e-6
+    assert np.linalg.norm(slow_ep.action[:, 3:6], axis=1).max() <= config.max_angular_speed + 1e-6
+    assert np.linalg.norm(fast_ep.action[:, :3], axis=1).max() > config.max_speed  # the demo was faster
+    assert len(slow_ep.state) > len(fast_ep.state)
+    slow = slow_ep.T_world_ee[:, :3, 3]
+    for p in fast_ep.T_world_ee[:, :3, 3]:
+        assert np.linalg.norm(slow - p, axis=1).min() < 1e-9
+    assert list(np.unique(slow_ep.phase)) == list(np.unique(fast_ep.phase))
 
 
 def test_gripper_commands_and_dwell(demo):

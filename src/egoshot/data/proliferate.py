@@ -4,11 +4,12 @@ A demo is a sequence of **phases**, split at its gripper events.  In each phase 
 relative to one **reference object**: the object it is about to close on; while it carries a portable
 object, the object it puts it down on (the nearest one at the release); a fixed object it pulls or
 turns stays the reference.  In its reference frame a phase's trajectory does not depend on where the
-objects stand, so a new episode places the objects anew -- the first one in front of the robot,
-turned to face it as it faced the person, the others swung around it, moved and turned --
-scales them, and rebuilds the world trajectory phase by phase: each phase mapped through its
-reference's new pose, blended into the previous phase's end over its first half, after an approach
-from the robot's start pose.  Episodes out of reach or through the table are dropped.
+objects stand, so a new episode places the objects anew -- the first one in front of the robot, the
+others swung around it and moved, each turned to face the robot as it faced the person (as the
+executor registers an object whose turn it cannot see) -- scales them, and rebuilds the world
+trajectory phase by phase: each phase mapped through its reference's new pose, blended into the
+previous phase's end over its first half, after an approach from the robot's start pose, and
+retimed to the robot's pace.  Episodes out of reach or through the table are dropped.
 
 An episode is what a policy sees and does every coarse step (``COARSE_DT``): the reference object's
 cloud and the robot state in its frame (``state_vector``), and the directional action to the next step
@@ -40,14 +41,18 @@ class ProliferationConfig:
     distance: tuple[float, float] = (0.45, 0.70)  # m: the first reference object's distance from the robot base
     bearing: float = np.radians(20)  # rad: its direction from the base, about +x
     facing: float = np.radians(25)  # rad: its turn away from facing the robot as it faced the person
-    around: float = np.pi  # rad: each other object's place swung about the first one by up to this
-    spread: tuple[float, float] = (0.8, 1.25)  # and its distance from the first one scaled by this
-    turn: float = np.pi  # rad: and the object turned about the table normal by up to this
+    around: float = np.pi  # rad: each other object's place swung about the first one by up to this,
+    spread: tuple[float, float] = (0.5, 1.25)  # its distance from the first one scaled by this, and the
+    #                                            object turned to face the robot as the first one is
     clearance: float = 0.02  # m: objects placed closer than this (in the table plane) overlap: redrawn
     start: tuple[float, float, float] = (0.35, 0.0, 0.35)  # robot's start: ee position (base frame), pointing down
     start_jitter: float = 0.03  # m
     reach: tuple[tuple[float, ...], ...] = ((0.15, -0.45, 0.0), (0.85, 0.45, 0.6))  # base frame; z 0: table
     approach_speed: float = 0.12  # m/s from the start pose to the demo's first pose
+    # The demo's path at the robot's pace: a person moves faster than the arm may (the executor caps it
+    # at 0.25 m/s, 1.5 rad/s); faster steps are split, so that every action is one the arm can follow.
+    max_speed: float = 0.2  # m/s
+    max_angular_speed: float = 1.0  # rad/s
     dwell: int = 1  # coarse steps still at each gripper event, for the gripper to act
     jitter: float = 0.002  # m: per-point noise of the clouds
     dropout: float = 0.3  # up to this share of each cloud's points dropped
@@ -80,8 +85,8 @@ class DemoPhases:
     phase: np.ndarray  # (S,) int
     T_first_other: dict[str, np.ndarray] = field(default_factory=dict)  # demo place of each object, frame of
     #                                                                    references[0], at the first sample
-    facing: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0]))  # unit (x, y): toward the person,
-    #                                                                          in references[0]'s frame
+    facing: dict[str, np.ndarray] = field(default_factory=dict)  # per object, unit (x, y): toward the person,
+    #                                                              in its own frame
 
     @property
     def n_events(self) -> int:
@@ -175,12 +180,13 @@ def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases
     idx = np.concatenate([[i] * (1 + dwell * (i > 0 and phase[i] != phase[i - 1])) for i in range(len(times))])
     first = frames[0]
     T_first = {o: np.linalg.inv(T_main[refs[0]][first]) @ T_main[o][first] for o in demo.objects}
-    facing = np.array([1.0, 0.0])
+    facing = {o: np.array([1.0, 0.0]) for o in demo.objects}
     ref = int(demo.meta.get("reference_frame", demo.frames[0]))
-    if np.isfinite(demo.T_cam_obj[ref]).all():  # the person's camera, seen from the first reference object
-        T_r0_cam = np.linalg.inv(demo.T_cam_obj[ref] @ T_main[refs[0]][ref])
-        if np.linalg.norm(T_r0_cam[:2, 3]) > 1e-6:
-            facing = T_r0_cam[:2, 3] / np.linalg.norm(T_r0_cam[:2, 3])
+    if np.isfinite(demo.T_cam_obj[ref]).all():  # the person's camera, seen from each object
+        for o in demo.objects:
+            T_o_cam = np.linalg.inv(demo.T_cam_obj[ref] @ T_main[o][ref])
+            if np.linalg.norm(T_o_cam[:2, 3]) > 1e-6:
+                facing[o] = T_o_cam[:2, 3] / np.linalg.norm(T_o_cam[:2, 3])
     others = {o: T_main[o][frames][idx] for o in demo.objects}
     return DemoPhases(references=refs, clouds=clouds, T_obj_gripper=G[idx], T_obj_other=others, closed=closed[idx],
                       phase=phase[idx], T_first_other=T_first, facing=facing)
@@ -246,6 +252,25 @@ def _approach(T_from: np.ndarray, T_to: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+def _retime(T: np.ndarray, step: float, angle: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poses T (S, 4, 4) with every move longer than ``step`` (m) or turn wider than ``angle`` (rad) split
+    into equal parts (positions linearly, rotations by slerp): the same path, no step faster.  Also,
+    per new pose, the sample whose phase and command it has: an inserted pose the move's start's (an
+    event happens on arriving at its pose)."""
+    out, source = [T[:1]], [0]
+    for i, (a, b) in enumerate(zip(T[:-1], T[1:])):
+        n = int(np.ceil(max(np.linalg.norm(b[:3, 3] - a[:3, 3]) / step,
+                            geo.rotation_distance(a[:3, :3], b[:3, :3]) / angle, 1.0) - 1e-9))
+        f = np.arange(1, n + 1) / n
+        seg = np.tile(np.eye(4), (n, 1, 1))
+        seg[:, :3, 3] = a[:3, 3] + f[:, None] * (b[:3, 3] - a[:3, 3])
+        seg[:, :3, :3] = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]])))(f).as_matrix()
+        seg[-1] = b
+        out.append(seg)
+        source += [i] * (n - 1) + [i + 1]
+    return np.concatenate(out), np.array(source)
+
+
 def _overlap(T_world: dict, clouds: dict, s: float, clearance: float) -> bool:
     """Whether any two placed objects' footprints come closer than ``clearance``."""
     from scipy.spatial import cKDTree
@@ -270,19 +295,23 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     s = float(rng.uniform(*config.scale))
     r0 = phases.references[0]
     d, bearing = rng.uniform(*config.distance), rng.uniform(-config.bearing, config.bearing)
-    centre = d * np.array([np.cos(bearing), np.sin(bearing), 0.0])
-    # Turn r0 so that its direction toward the person points at the robot's base (+- facing).
-    to_base = np.arctan2(-centre[1], -centre[0])
-    yaw = to_base - np.arctan2(phases.facing[1], phases.facing[0]) + rng.uniform(-config.facing, config.facing)
-    T_world = {r0: _yaw(yaw, centre)}
+
+    def facing_base(name: str, centre: np.ndarray) -> np.ndarray:
+        """The object at ``centre``, turned so that its direction toward the person points at the
+        robot's base (+- facing), as the executor registers an object whose turn it cannot see."""
+        to_base = np.arctan2(-centre[1], -centre[0])
+        f = phases.facing[name]
+        return _yaw(to_base - np.arctan2(f[1], f[0]) + rng.uniform(-config.facing, config.facing), centre)
+
+    T_world = {r0: facing_base(r0, d * np.array([np.cos(bearing), np.sin(bearing), 0.0]))}
     for name, T in phases.T_first_other.items():
         if name != r0:
             place = _scaled(T, s * rng.uniform(*config.spread))
-            swing = _yaw(rng.uniform(-config.around, config.around))
-            T_world[name] = T_world[r0] @ swing @ place @ _yaw(rng.uniform(-config.turn, config.turn))
+            centre = (T_world[r0] @ _yaw(rng.uniform(-config.around, config.around)) @ place)[:3, 3]
+            T_world[name] = facing_base(name, centre * [1.0, 1.0, 0.0])
     if _overlap(T_world, phases.clouds, s, config.clearance):
         return None
-    # The world trajectory, phase by phase.
+    # The world trajectory, phase by phase, at the robot's pace.
     parts, last = [], None
     for k in range(phases.n_events + 1):
         idx = np.flatnonzero(phases.phase == k)
@@ -295,13 +324,13 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
             P = _blend(P, parts[-1][-1], T_is, max(1, len(idx) // 2))
         parts.append(P)
         last = idx[-1]
-    T_ee = np.concatenate(parts)
+    T_ee, source = _retime(np.concatenate(parts), config.max_speed * config.dt, config.max_angular_speed * config.dt)
     start = geo.make_T(np.diag([1.0, -1.0, -1.0]),
                        np.asarray(config.start) + rng.uniform(-config.start_jitter, config.start_jitter, 3))
     n_app = max(2, int(np.ceil(np.linalg.norm(T_ee[0, :3, 3] - start[:3, 3]) / config.approach_speed / config.dt)))
     T_ee = np.concatenate([_approach(start, T_ee[0], n_app), T_ee])
-    phase = np.concatenate([np.zeros(n_app, int), phases.phase])
-    closed = np.concatenate([np.zeros(n_app, bool), phases.closed])
+    phase = np.concatenate([np.zeros(n_app, int), phases.phase[source]])
+    closed = np.concatenate([np.zeros(n_app, bool), phases.closed[source]])
     lo, hi = (np.asarray(b) for b in config.reach)
     if np.any(T_ee[:, :3, 3] < lo) or np.any(T_ee[:, :3, 3] > hi):
         return None

@@ -121,7 +121,7 @@ def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", 
     policy.fit_normalizers(data.points.reshape(-1, 3), data.state, data.action)
     log = train(policy, data, train_config, out, resume=resume, progress=progress)
     bundle = Bundle(policy=policy, references=phases.references, clouds=phases.clouds,
-                    facing={phases.references[0]: phases.facing}, coarse_dt=prolif.dt, keyposes=phases.keyposes(),
+                    facing=phases.facing, coarse_dt=prolif.dt, keyposes=phases.keyposes(),
                     meta={"demo": str(Path(demo_path).resolve()), "preset": preset, "seed": seed,
                           "task": demo.camera.get("task"), "episodes": len(episodes), "samples": len(data),
                           "proliferation": asdict(prolif), "train": asdict(train_config),
