@@ -92,6 +92,31 @@ def test_executor_reads_no_privileged_state(grape_env, pick_and_place_demo, monk
     assert set(ex.T_world) == {"cube", "box"}
 
 
+def test_fine_offsets_stay_inside_the_sphere_around_the_coarse_target(grape_env, pick_and_place_demo):
+    """Whatever the fine policy outputs, the target the arm is sent is within 5 cm of the coarse target,
+    and the fine step runs ten times per coarse step."""
+    from egoshot.refine.reward import SPHERE, into_sphere
+
+    class Wild:  # a fine policy gone wrong: huge offsets
+        calls = 0
+
+        def offset(self, observation):
+            Wild.calls += 1
+            assert observation.shape == (9,) and np.all(np.isfinite(observation))
+            return into_sphere(np.random.default_rng(Wild.calls).uniform(-50, 50, 3))
+
+    ex = CoarseExecutor(_tiny_bundle(pick_and_place_demo), fine=Wild())
+    sent = []
+    ex.reset(grape_env)
+    real = ex.guard.command
+    ex.guard.command = lambda T, target, g: (sent.append((target.copy(), ex.target.copy())), real(T, target, g))[1]
+    for _ in range(2 * ex.ticks_per_step):
+        grape_env.step(ex.act(None))
+    assert ex.ticks_per_step == 10 and Wild.calls == 2 * ex.ticks_per_step
+    gaps = [np.linalg.norm(t[:3, 3] - c[:3, 3]) for t, c in sent]
+    assert max(gaps) <= SPHERE + 1e-9 and max(gaps) > 0.5 * SPHERE
+
+
 def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     """Near the event's pose the executor goes onto it, then closes there and moves to the next phase;
     far from it, nothing happens even if the policy asks."""

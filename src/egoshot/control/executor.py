@@ -61,9 +61,9 @@ class CoarseExecutor:
     """A bundle behind the evaluation's policy interface: ``reset(env)``, then ``act(obs)`` each step."""
 
     def __init__(self, bundle, seed: int = 0, name: str | None = None, keyframes: bool = True,
-                 limits: Limits = Limits()):
-        self.bundle, self.keyframes, self.limits = bundle, keyframes, limits
-        self.policy = bundle.policy
+                 limits: Limits = Limits(), policy=None, fine=None):
+        self.bundle, self.keyframes, self.limits, self.fine = bundle, keyframes, limits, fine
+        self.policy = policy or bundle.policy  # or an Ensemble, predicting as one policy
         self.name = name or f"egoshot-{bundle.policy.config.encoder}"
         self.seed = seed
 
@@ -103,6 +103,7 @@ class CoarseExecutor:
         self.still = 0  # coarse steps left to stay still while the gripper acts
         self.nan_plans = 0  # predictions refused for NaN
         self.target = env.ee_T()
+        self.coarse_direction = np.zeros(3)  # this coarse step's move (world), for the fine reward
         self.guard = ArmGuard(env.control_dt, self.limits)
 
     @property
@@ -201,11 +202,36 @@ class CoarseExecutor:
         self.queue.clear()
         self.still = DWELL
 
-    def act(self, obs: dict) -> np.ndarray:
+    # -- the fine schedule -------------------------------------------------------------------------
+    def p_target(self) -> np.ndarray:
+        """The fine controller's target (world): the next event's keypose, or, after the last event,
+        the coarse target."""
+        if self.phase >= self.bundle.n_events:
+            return self.target[:3, 3].copy()
+        return (self.T_world[self.reference] @ self._keypose())[:3, 3]
+
+    def fine_observation(self) -> np.ndarray:
+        from egoshot.refine.fine import fine_observation
+
+        return fine_observation(self.T_world[self.reference][:3, :3], self.env.ee_T()[:3, 3], self.target[:3, 3],
+                                self.p_target(), self.closed, self.phase / max(1, self.bundle.n_events),
+                                (self.tick % self.ticks_per_step) / self.ticks_per_step)
+
+    def act(self, obs: dict, offset: np.ndarray | None = None) -> np.ndarray:
+        """The arm's action this control step.  Every ``ticks_per_step`` steps the coarse step plans a
+        target; in between, the fine controller (or ``offset``, in the reference frame, inside the
+        sphere) moves it, except while the gripper acts on a keyframe's pose, which is exact."""
         if self.tick % self.ticks_per_step == 0:
             self._next_target()
+            self.coarse_direction = self.target[:3, 3] - self.env.ee_T()[:3, 3]
+        target = self.target
+        if offset is None and self.fine is not None:
+            offset = self.fine.offset(self.fine_observation())
+        if offset is not None and not (self.servo or self.still):
+            target = self.target.copy()
+            target[:3, 3] += self.T_world[self.reference][:3, :3] @ offset
         self.tick += 1
-        return self.guard.command(self.env.ee_T(), self.target, float(self.closed))
+        return self.guard.command(self.env.ee_T(), target, float(self.closed))
 
 
 def _similar_size(model: np.ndarray, observed: np.ndarray, ratio: float = 1.8) -> bool:

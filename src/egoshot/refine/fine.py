@@ -1,0 +1,125 @@
+"""The SAC fine controller (the core paper's section 4.3): every control step (10 per coarse step) it
+moves the coarse target by an offset inside a 5 cm sphere, toward the target keypose.
+
+**p_target**, which the paper leaves open, is the demo's next gripper-event pose (the keypose the
+coarse executor would go onto), mapped into the world through the current reference object's observed
+pose; after the last event, when no keypose is left, it is the coarse target itself (the fine
+controller then only tracks the coarse plan).  The fine controller sees, in the reference object's
+frame: the target keypose and the coarse target relative to the end effector, the gripper command,
+the task's progress and how far into the coarse step it is.  Its action, in [-1, 1]^3, becomes an
+offset in the sphere (``into_sphere``), in the reference frame, added to the coarse target
+(the parallelogram rule); the executor does the composing.
+
+It is trained with stable-baselines3's SAC in the robot world, on the task at hand with object
+poses drawn by the task, the coarse executor giving the coarse targets (``FineEnv``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from egoshot.errors import UserError
+from egoshot.io import atomic_folder
+from egoshot.refine.reward import RewardConfig, fine_reward, into_sphere
+
+OBS_DIM = 9
+MODEL_FILE, CONFIG_FILE = "sac.zip", "fine.json"
+
+
+def fine_observation(R_ref: np.ndarray, p_ee: np.ndarray, p_coarse: np.ndarray, p_target: np.ndarray,
+                     closed: bool, progress: float, step_fraction: float) -> np.ndarray:
+    """What the fine policy sees (float32, OBS_DIM): world positions turned into the reference frame."""
+    to_ref = R_ref.T
+    return np.concatenate([to_ref @ (p_target - p_ee), to_ref @ (p_coarse - p_ee),
+                           [float(closed), progress, step_fraction]]).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class FineConfig:
+    steps: int = 20_000  # environment steps of SAC training
+    learning_starts: int = 1_000
+    batch_size: int = 128
+    buffer_size: int = 50_000
+    learning_rate: float = 1e-3
+    gamma: float = 0.95  # a short horizon: the target is the next keypose, seconds away
+    net_arch: tuple[int, ...] = (64, 64)
+    train_seed: int = 10_000  # the task seeds SAC trains on start here: far from evaluation's
+    seed: int = 0
+    reward: RewardConfig = RewardConfig()
+
+
+class FineEnv(gym.Env):
+    """The robot world seen by the fine policy: ``task_env`` (a TaskEnv) driven by ``executor`` (a
+    CoarseExecutor), whose coarse target each action offsets.  One step = one control step."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task_env, executor, reward: RewardConfig = RewardConfig()):
+        self.env, self.executor, self.reward = task_env, executor, reward
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.task_obs, info = self.env.reset(seed=seed, options=options)
+        self.executor.reset(self.env)
+        return self.executor.fine_observation(), info
+
+    def step(self, action):
+        p0 = self.env.ee_T()[:3, 3].copy()
+        arm = self.executor.act(self.task_obs, offset=into_sphere(action))
+        coarse = self.executor.coarse_direction.copy()
+        self.task_obs, _, terminated, truncated, info = self.env.step(arm)
+        p1 = self.env.ee_T()[:3, 3]
+        r = fine_reward(p1, self.executor.p_target(), p1 - p0, coarse, self.reward)
+        return self.executor.fine_observation(), r, terminated, truncated, info
+
+
+class FineController:
+    """A trained fine policy: ``offset(observation)`` -> an offset (3,) inside the sphere, in the
+    reference frame."""
+
+    def __init__(self, model, config: FineConfig):
+        self.model, self.config = model, config
+
+    def offset(self, observation: np.ndarray) -> np.ndarray:
+        action, _ = self.model.predict(observation, deterministic=True)
+        return into_sphere(action)
+
+    def save(self, path: str | Path, overwrite: bool = False) -> None:
+        with atomic_folder(path, force=overwrite) as tmp:
+            self.model.save(tmp / MODEL_FILE)
+            (tmp / CONFIG_FILE).write_text(json.dumps(asdict(self.config), indent=2))
+
+    @classmethod
+    def load(cls, path: str | Path) -> FineController:
+        from stable_baselines3 import SAC
+
+        path = Path(path)
+        try:
+            doc = json.loads((path / CONFIG_FILE).read_text())
+            config = FineConfig(**{**doc, "net_arch": tuple(doc["net_arch"]), "reward": RewardConfig(**doc["reward"])})
+            model = SAC.load(path / MODEL_FILE, device="cpu")
+        except Exception as e:  # missing, truncated or foreign files: many kinds of error
+            raise UserError(f"{path} is not a readable fine controller ({type(e).__name__}: {e})") from None
+        return cls(model, config)
+
+
+def train_fine(task_env, executor, config: FineConfig = FineConfig(), progress: bool = False) -> FineController:
+    """SAC on ``FineEnv(task_env, executor)``; the task's episodes start at seed ``config.train_seed``."""
+    import torch
+    from stable_baselines3 import SAC
+
+    env = FineEnv(task_env, executor, config.reward)
+    env.reset(seed=config.train_seed)
+    torch.manual_seed(config.seed)
+    model = SAC("MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
+                learning_starts=config.learning_starts, batch_size=config.batch_size, gamma=config.gamma,
+                policy_kwargs={"net_arch": list(config.net_arch)}, seed=config.seed, device="cpu", verbose=0)
+    model.learn(total_timesteps=config.steps, progress_bar=progress)
+    return FineController(model, config)
