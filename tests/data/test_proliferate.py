@@ -26,10 +26,11 @@ def test_phase_references_follow_the_events(demo):
 
 
 def test_episode_is_the_demo_in_each_reference_frame(demo):
-    """The first object placed afresh: after the approach, every step of its phase is the demo's pose in
-    its frame, scaled; the state carries it, and the actions integrate to the next pose, in every phase.
-    Every object faces the robot's base as it faced the person."""
-    config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), dwell=0, max_speed=np.inf, max_angular_speed=np.inf)
+    """The first object placed afresh, the others where the demo had them: after the approach, every step
+    in its phase's reference frame is the demo's pose there, scaled; the state carries it, and the
+    actions integrate to the next pose."""
+    config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), turn=0.0, dwell=0, max_speed=np.inf,
+                                 max_angular_speed=np.inf)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(0)
     episodes = [e for e in (make_episode(phases, config, rng) for _ in range(10)) if e is not None]
@@ -37,8 +38,6 @@ def test_episode_is_the_demo_in_each_reference_frame(demo):
     for ep in episodes:
         demo_part = slice(ep.demo_start, None)
         for j, k in zip(range(ep.demo_start, len(ep.state)), phases.phase):
-            if k > 0:
-                break
             T = np.linalg.inv(ep.T_world_obj[phases.references[k]]) @ ep.T_world_ee[j]
             expected = phases.T_ref_gripper[j - ep.demo_start].copy()
             expected[:3, 3] *= ep.scale
@@ -49,13 +48,14 @@ def test_episode_is_the_demo_in_each_reference_frame(demo):
             T_inv = np.linalg.inv(ep.T_world_obj[ref])
             nxt = geo.integrate_twist(T_inv @ ep.T_world_ee[j], ep.action[j, :3], ep.action[j, 3:6], config.dt)
             assert np.allclose(nxt, T_inv @ ep.T_world_ee[j + 1], atol=1e-6)
-        for name, T in ep.T_world_obj.items():  # its person-side toward the robot's base
-            to_base = -T[:2, 3] / np.linalg.norm(T[:2, 3])
-            assert T[:2, :2] @ phases.facing[name] @ to_base > np.cos(config.facing) - 1e-6
+        # The cube stands in front of the robot, its person-side toward the robot's base.
+        T_cube = ep.T_world_obj["cube"]
+        to_base = -T_cube[:2, 3] / np.linalg.norm(T_cube[:2, 3])
+        assert T_cube[:2, :2] @ phases.facing["cube"] @ to_base > np.cos(config.facing + config.bearing) - 1e-6
 
 
 def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
-    """With the box swung around the cube, moved and turned toward the robot, each phase's second half
+    """With the box swung around the cube, moved and turned, each phase's second half
     is still exactly the demo's motion relative to its reference (the first half bends from where the
     previous phase ended)."""
     config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=np.inf, max_angular_speed=np.inf)

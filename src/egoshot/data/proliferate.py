@@ -4,9 +4,9 @@ A demo is a sequence of **phases**, split at its gripper events.  In each phase 
 relative to one **reference object**: the object it is about to close on; while it carries a portable
 object, the object it puts it down on (the nearest one at the release); a fixed object it pulls or
 turns stays the reference.  In its reference frame a phase's trajectory does not depend on where the
-objects stand, so a new episode places the objects anew -- the first one in front of the robot, the
-others swung around it and moved, each turned to face the robot as it faced the person (as the
-executor registers an object whose turn it cannot see) -- scales them, and rebuilds the world
+objects stand, so a new episode places the objects anew -- the first one in front of the robot,
+turned to face it as it faced the person, the others swung around it, moved and turned (the robot's
+world may turn them any way) -- scales them, and rebuilds the world
 trajectory phase by phase: each phase mapped through its reference's new pose, blended into the
 previous phase's end over its first half, after an approach from the robot's start pose, and
 retimed to the robot's pace.  Episodes out of reach or through the table are dropped.
@@ -42,8 +42,8 @@ class ProliferationConfig:
     bearing: float = np.radians(20)  # rad: its direction from the base, about +x
     facing: float = np.radians(25)  # rad: its turn away from facing the robot as it faced the person
     around: float = np.pi  # rad: each other object's place swung about the first one by up to this,
-    spread: tuple[float, float] = (0.5, 1.25)  # its distance from the first one scaled by this, and the
-    #                                            object turned to face the robot as the first one is
+    spread: tuple[float, float] = (0.5, 1.25)  # its distance from the first one scaled by this,
+    turn: float = np.pi  # rad: and the object turned about the table normal by up to this
     clearance: float = 0.02  # m: objects placed closer than this (in the table plane) overlap: redrawn
     start: tuple[float, float, float] = (0.35, 0.0, 0.35)  # robot's start: ee position (base frame), pointing down
     start_jitter: float = 0.03  # m
@@ -296,19 +296,16 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     r0 = phases.references[0]
     d, bearing = rng.uniform(*config.distance), rng.uniform(-config.bearing, config.bearing)
 
-    def facing_base(name: str, centre: np.ndarray) -> np.ndarray:
-        """The object at ``centre``, turned so that its direction toward the person points at the
-        robot's base (+- facing), as the executor registers an object whose turn it cannot see."""
-        to_base = np.arctan2(-centre[1], -centre[0])
-        f = phases.facing[name]
-        return _yaw(to_base - np.arctan2(f[1], f[0]) + rng.uniform(-config.facing, config.facing), centre)
-
-    T_world = {r0: facing_base(r0, d * np.array([np.cos(bearing), np.sin(bearing), 0.0]))}
+    centre = d * np.array([np.cos(bearing), np.sin(bearing), 0.0])
+    # Turn r0 so that its direction toward the person points at the robot's base (+- facing).
+    to_base = np.arctan2(-centre[1], -centre[0])
+    f = phases.facing[r0]
+    T_world = {r0: _yaw(to_base - np.arctan2(f[1], f[0]) + rng.uniform(-config.facing, config.facing), centre)}
     for name, T in phases.T_first_other.items():
         if name != r0:
             place = _scaled(T, s * rng.uniform(*config.spread))
-            centre = (T_world[r0] @ _yaw(rng.uniform(-config.around, config.around)) @ place)[:3, 3]
-            T_world[name] = facing_base(name, centre * [1.0, 1.0, 0.0])
+            swing = _yaw(rng.uniform(-config.around, config.around))
+            T_world[name] = T_world[r0] @ swing @ place @ _yaw(rng.uniform(-config.turn, config.turn))
     if _overlap(T_world, phases.clouds, s, config.clearance):
         return None
     # The world trajectory, phase by phase, at the robot's pace.
