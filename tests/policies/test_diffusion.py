@@ -169,3 +169,27 @@ def test_policy_batch_rejects_different_architectures():
     fewer_steps = dataclasses.replace(TINY, num_inference_steps=5)
     with pytest.raises(ValueError, match="schedule"):
         PolicyBatch([DiffusionPolicy(TINY), DiffusionPolicy(fewer_steps)])
+
+
+def test_behaviour_cloning_baseline_learns_and_round_trips(tmp_path):
+    """The BC baseline (the same encoders, an MLP head) fits the synthetic actions and saves/loads."""
+    from egoshot.policies.bc import BCPolicy
+
+    data = synthetic_dataset(TINY, 32)
+    torch.manual_seed(0)
+    policy = BCPolicy(TINY)
+    policy.fit_normalizers(data["points"], data["state"], data["action"])
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    first = policy.compute_loss(data).item()
+    for _ in range(200):
+        loss = policy.compute_loss(data)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert loss.item() < 0.1 * first
+    predicted = policy.predict_action(data["points"][:4], data["state"][:4])
+    assert predicted.shape == (4, TINY.horizon, TINY.action_dim)
+    assert torch.mean((predicted - data["action"][:4]) ** 2) < 0.01
+    policy.save(tmp_path / "bc")
+    again = BCPolicy.load(tmp_path / "bc")
+    assert torch.equal(again.predict_action(data["points"][:4], data["state"][:4]), predicted)

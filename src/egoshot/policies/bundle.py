@@ -25,11 +25,13 @@ from egoshot.data.demo import Demo
 from egoshot.data.proliferate import COARSE_DT, ProliferationConfig, demo_phases, proliferate
 from egoshot.errors import UserError
 from egoshot.io import atomic_path, check_writable_folder
+from egoshot.policies.bc import BCPolicy
 from egoshot.policies.diffusion.configuration import DiffusionConfig
 from egoshot.policies.diffusion.modeling import DiffusionPolicy
 from egoshot.policies.training import CHECKPOINT, PRESETS, TrainConfig, WindowDataset, train
 
 BUNDLE_FILE = "bundle.json"
+POLICY_KINDS = {"diffusion": DiffusionPolicy, "bc": BCPolicy}  # bundle.json's "policy_kind" -> its class
 
 
 @dataclass
@@ -85,14 +87,19 @@ class Bundle:
         except (ValueError, KeyError, TypeError, AttributeError, OSError) as e:
             raise UserError(f"{path} is a corrupt bundle ({e}): train it again") from None
         meta = {k: v for k, v in doc.items() if k not in ("references", "facing", "coarse_dt", "keyposes")}
-        return cls(policy=DiffusionPolicy.load(path / "policy"), references=doc["references"], clouds=clouds,
+        kind = POLICY_KINDS.get(doc.get("policy_kind", "diffusion"))
+        if kind is None:
+            raise UserError(f"{path} is a corrupt bundle (unknown policy_kind {doc['policy_kind']!r}): "
+                            "train it again")
+        return cls(policy=kind.load(path / "policy"), references=doc["references"], clouds=clouds,
                    facing=facing, coarse_dt=coarse_dt, keyposes=keyposes, meta=meta)
 
 
 def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", seed: int = 0,
                  resume: bool = False, force: bool = False, encoder: str = "dp3",
                  proliferation: ProliferationConfig | None = None, train_config: TrainConfig | None = None,
-                 policy_config: DiffusionConfig | None = None, progress: bool = True) -> Bundle:
+                 policy_config: DiffusionConfig | None = None, progress: bool = True,
+                 policy_kind: str = "diffusion") -> Bundle:
     """Proliferate the demo, train a diffusion policy on it, and write the bundle into ``out``."""
     import shutil
 
@@ -116,14 +123,16 @@ def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", 
         shutil.rmtree(out)
     check_writable_folder(out)
     torch.manual_seed(seed)
-    policy = DiffusionPolicy(replace(policy_config or DiffusionConfig(), encoder=encoder, n_points=prolif.n_points))
+    policy = POLICY_KINDS[policy_kind](replace(policy_config or DiffusionConfig(), encoder=encoder,
+                                              n_points=prolif.n_points))
     data = WindowDataset(episodes, policy.config.n_obs_steps, policy.config.horizon)
     policy.fit_normalizers(data.points.reshape(-1, 3), data.state, data.action)
     log = train(policy, data, train_config, out, resume=resume, progress=progress)
     bundle = Bundle(policy=policy, references=phases.references, clouds=phases.clouds,
                     facing=phases.facing, coarse_dt=prolif.dt, keyposes=phases.keyposes(),
-                    meta={"demo": str(Path(demo_path).resolve()), "preset": preset, "seed": seed,
-                          "task": demo.camera.get("task"), "episodes": len(episodes), "samples": len(data),
+                    meta={"demo": str(Path(demo_path).resolve()), "policy_kind": policy_kind, "preset": preset,
+                          "seed": seed, "task": demo.camera.get("task"), "episodes": len(episodes),
+                          "samples": len(data),
                           "proliferation": asdict(prolif), "train": asdict(train_config),
                           "train_seconds": log["seconds"], "total_seconds": time.perf_counter() - t0,
                           "loss": log["loss"]})
