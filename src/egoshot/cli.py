@@ -133,6 +133,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="episode i uses seed + i (keep them off the training seeds)")
     ev.add_argument("--json", action="store_true", help="print the evaluation JSON as the last line")
 
+    rn = sub.add_parser("run", help="the whole flow: synthesise a demo, extract, train, evaluate, report")
+    rn.add_argument("--task", type=_task, default="pull-drawer")
+    rn.add_argument("--preset", choices=("quick", "full"), default="quick")
+    rn.add_argument("--seed", type=_seed, default=0)
+    rn.add_argument("--out", default=None, metavar="DIR", help="default: runs/<task>-<preset>-<seed>; an "
+                    "existing one is resumed (its finished stages kept), or started afresh with --force")
+    rn.add_argument("--trials", type=_positive, default=40, help="per system (the paper's protocol: 40)")
+    rn.add_argument("--no-ablations", action="store_true", help="skip the ablation table")
+    rn.add_argument("--force", action="store_true", help="start --out afresh if it exists")
+    rn.add_argument("--json", action="store_true", help="print the full system's evaluation JSON, "
+                    "with the baselines', as the last line")
+
     hd = sub.add_parser("hands", help="detect hand keypoints in photos (MediaPipe HandLandmarker, offline)")
     hd.add_argument("images", nargs="+", metavar="IMAGE")
     hd.add_argument("--json", action="store_true", help="print one JSON object with every detection")
@@ -213,6 +225,24 @@ def _evaluate_and_report(env, policy, args, title: str, variants: list[str] | No
         env.close()
     print(f"{title}, {args.episodes} episodes from seed {args.seed}")
     print(format_table(summary))
+    if args.json:
+        print(json.dumps(summary))
+    return 0
+
+
+def cmd_run(args) -> int:
+    from egoshot.evaluation.metrics import format_table
+    from egoshot.evaluation.run import RunConfig, run
+
+    out = args.out or f"runs/{args.task}-{args.preset}-{args.seed}"
+    config = RunConfig(task=args.task, preset=args.preset, seed=args.seed, trials=args.trials,
+                       ablations=not args.no_ablations)
+    summary = run(config, out, force=args.force, progress=True)
+    print(f"{args.task}: egoshot over {summary['episodes']} trials")
+    print(format_table(summary))
+    for name, r in summary["baselines"].items():
+        print(f"{name}: success {r['final_success_rate']:.2f}, average length {r['average_length']:.2f}")
+    print(f"report: {out}/report.md")
     if args.json:
         print(json.dumps(summary))
     return 0
@@ -349,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {"tasks": cmd_tasks, ("sim", "experts"): cmd_sim_experts, ("sim", "render"): cmd_sim_render,
                 "synth": cmd_synth, "hands": cmd_hands, "extract": cmd_extract,
-                "score-extraction": cmd_score_extraction, "train": cmd_train, "eval": cmd_eval}
+                "score-extraction": cmd_score_extraction, "train": cmd_train, "eval": cmd_eval, "run": cmd_run}
     key = args.command if args.command != "sim" else ("sim", args.sim_command)
     try:
         return handlers[key](args)

@@ -47,12 +47,17 @@ class PretrainConfig:
         return hashlib.sha256(doc.encode()).hexdigest()[:16]
 
 
+def pretrained_folder(config: PretrainConfig, cache: Path | None = None) -> Path:
+    """Where the policy for ``config`` is cached: ``policy/``, and its demos under ``data/``."""
+    return (cache or cache_root()) / "pretrained" / config.key()
+
+
 def pretrained_policy(config: PretrainConfig = PretrainConfig(), cache: Path | None = None,
                       progress: bool = True) -> DiffusionPolicy:
     """The policy for ``config``: loaded from the cache, or generated, trained and cached."""
     from egoshot.data.pretraining import generate_pretraining
 
-    folder = (cache or cache_root()) / "pretrained" / config.key()
+    folder = pretrained_folder(config, cache)
     if (folder / "policy" / "config.json").is_file():
         return DiffusionPolicy.load(folder / "policy")
     folder.mkdir(parents=True, exist_ok=True)

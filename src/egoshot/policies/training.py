@@ -27,7 +27,7 @@ CHECKPOINT = "checkpoint"  # the latest checkpoint's folder inside the training 
 class TrainConfig:
     steps: int = 3000
     batch_size: int = 64
-    lr: float = 1e-4
+    lr: float = 1e-3  # our small U-Net and short budget: 1e-4 (DP3's) leaves the carry phases unlearnt at 3000 steps
     weight_decay: float = 1e-6
     warmup_steps: int = 100
     ema_power: float = 0.75  # EMA warm-up as diffusion_policy's: decay 1 - (1 + step)^-power, capped
@@ -36,7 +36,8 @@ class TrainConfig:
     seed: int = 0
 
 
-PRESETS = {"quick": TrainConfig(steps=3000), "full": TrainConfig(steps=20000, checkpoint_every=2000)}
+PRESETS = {"quick": TrainConfig(steps=3000), "full": TrainConfig(steps=20000, checkpoint_every=2000),
+           "smoke": TrainConfig(steps=20, checkpoint_every=10)}  # smoke: checks that a flow runs, learns nothing
 
 
 class WindowDataset:

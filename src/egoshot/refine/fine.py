@@ -25,7 +25,7 @@ import numpy as np
 
 from egoshot.errors import UserError
 from egoshot.io import atomic_folder
-from egoshot.refine.reward import RewardConfig, fine_reward, into_sphere
+from egoshot.refine.reward import SPHERE, RewardConfig, fine_reward, into_sphere
 
 OBS_DIM = 9
 MODEL_FILE, CONFIG_FILE = "sac.zip", "fine.json"
@@ -81,15 +81,15 @@ class FineEnv(gym.Env):
 
 
 class FineController:
-    """A trained fine policy: ``offset(observation)`` -> an offset (3,) inside the sphere, in the
-    reference frame."""
+    """A trained fine policy: ``offset(observation)`` -> an offset (3,) inside the sphere of ``radius``
+    (the 5 cm action space; a wider one only for the ablation without it), in the reference frame."""
 
-    def __init__(self, model, config: FineConfig):
-        self.model, self.config = model, config
+    def __init__(self, model, config: FineConfig, radius: float = SPHERE):
+        self.model, self.config, self.radius = model, config, radius
 
     def offset(self, observation: np.ndarray) -> np.ndarray:
         action, _ = self.model.predict(observation, deterministic=True)
-        return into_sphere(action)
+        return into_sphere(action, self.radius)
 
     def save(self, path: str | Path, overwrite: bool = False) -> None:
         with atomic_folder(path, force=overwrite) as tmp:
@@ -108,6 +108,17 @@ class FineController:
         except Exception as e:  # missing, truncated or foreign files: many kinds of error
             raise UserError(f"{path} is not a readable fine controller ({type(e).__name__}: {e})") from None
         return cls(model, config)
+
+
+class ProportionalFine:
+    """The classical fine controller of the comparison: the offset a proportional law toward the target
+    keypose gives, inside the sphere."""
+
+    def __init__(self, gain: float = 1.0, radius: float = SPHERE):
+        self.gain, self.radius = gain, radius
+
+    def offset(self, observation: np.ndarray) -> np.ndarray:
+        return into_sphere(self.gain * np.asarray(observation[:3]) / self.radius, self.radius)
 
 
 def train_fine(task_env, executor, config: FineConfig = FineConfig(), progress: bool = False) -> FineController:

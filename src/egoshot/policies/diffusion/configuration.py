@@ -29,7 +29,9 @@ class DiffusionConfig:
     n_groups: int = 8
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
-    prediction_type: str = "epsilon"  # the network predicts the noise ("epsilon") or the clean actions ("sample")
+    # The network predicts the clean actions ("sample", as DP3) or the noise ("epsilon"): on one
+    # proliferated demo "sample" fits the action chunks several times closer at the same budget.
+    prediction_type: str = "sample"
     num_inference_steps: int = 10
     clip_sample: bool = True
 

@@ -1,0 +1,75 @@
+"""A bundle's ensemble: its egocentric policy and the policies pretrained on simulated primitives, each
+with a morphology prototype, and the morphology encoder trained on all their objects.
+
+Members: one policy per group of primitives (``PRETRAINED_GROUPS``, trained once and cached, see
+``egoshot.policies.pretrained``) and the bundle's own.  A member's prototype is the normalised mean
+embedding of the objects it learnt from: the primitives' simple objects, or the demo's objects.
+Saved inside the bundle as ``ensemble/`` (``ensemble.json``, ``morphology/``, ``members/<name>/``), so
+that a bundle carries everything it runs with.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from egoshot.data.demo import Demo
+from egoshot.ensemble.bagging import Ensemble
+from egoshot.ensemble.morphology import MorphologyConfig, MorphologyEncoder, train_morphology
+from egoshot.errors import UserError
+from egoshot.io import atomic_folder
+from egoshot.policies.diffusion.modeling import DiffusionPolicy
+from egoshot.policies.pretrained import PretrainConfig, pretrained_folder, pretrained_policy
+
+PRETRAINED_GROUPS = {"pick-place": ("reach", "grasp", "place"), "articulated": ("pull", "rotate")}
+EGOCENTRIC = "egocentric"
+FOLDER = "ensemble"
+
+
+def _prototype(encoder: MorphologyEncoder, clouds: list[np.ndarray]) -> torch.Tensor:
+    return F.normalize(encoder.embed(clouds).mean(dim=0), dim=0)
+
+
+def build_ensemble(bundle, bundle_path: str | Path, cache: Path | None = None,
+                   morphology: MorphologyConfig = MorphologyConfig(), progress: bool = False,
+                   groups: dict[str, tuple[str, ...]] = PRETRAINED_GROUPS) -> Ensemble:
+    """Train (or load from the cache) the pretrained members and the morphology encoder, and save the
+    ensemble into ``bundle_path/ensemble``."""
+    members, member_clouds = {}, {}
+    for name, kinds in groups.items():
+        config = PretrainConfig(kinds=kinds, policy=bundle.policy.config)
+        members[name] = pretrained_policy(config, cache, progress)
+        member_clouds[name] = [c for d in sorted((pretrained_folder(config, cache) / "data").iterdir())
+                               for c in Demo.load(d).clouds.values()]
+    members[EGOCENTRIC], member_clouds[EGOCENTRIC] = bundle.policy, list(bundle.clouds.values())
+    pool = [c for clouds in member_clouds.values() for c in clouds]
+    encoder, losses = train_morphology(pool, morphology, progress=progress)
+    prototypes = torch.stack([_prototype(encoder, member_clouds[n]) for n in members])
+    with atomic_folder(Path(bundle_path) / FOLDER, force=True) as tmp:
+        encoder.save(tmp / "morphology")
+        for name, policy in members.items():
+            if name != EGOCENTRIC:
+                policy.save(tmp / "members" / name)
+        (tmp / "ensemble.json").write_text(json.dumps({
+            "members": list(members), "prototypes": prototypes.tolist(),
+            "morphology_loss": [losses[0], losses[-1]], "objects": {n: len(c) for n, c in member_clouds.items()}},
+            indent=2))
+    return Ensemble(list(members.values()), prototypes, encoder, names=list(members))
+
+
+def load_ensemble(bundle, bundle_path: str | Path) -> Ensemble:
+    folder = Path(bundle_path) / FOLDER
+    if not (folder / "ensemble.json").is_file():
+        raise UserError(f"{bundle_path} has no ensemble: build it with `egoshot train --ensemble` (or run)")
+    try:
+        doc = json.loads((folder / "ensemble.json").read_text())
+        policies = [bundle.policy if n == EGOCENTRIC else DiffusionPolicy.load(folder / "members" / n)
+                    for n in doc["members"]]
+        prototypes = torch.tensor(doc["prototypes"])
+    except (ValueError, KeyError, OSError) as e:
+        raise UserError(f"{folder} is a corrupt ensemble ({e}): build it again") from None
+    return Ensemble(policies, prototypes, MorphologyEncoder.load(folder / "morphology"), names=doc["members"])

@@ -1,0 +1,273 @@
+"""``egoshot run``: the whole flow on one task, from a synthetic egocentric recording to a report.
+
+Stages, each written into ``out`` and skipped when its output is already there (so an interrupted run
+resumes where it stopped; the training inside a stage resumes from its checkpoint):
+
+1. ``recording/``  an egocentric RGB-D recording of a human hand doing the task (``synthesize``);
+2. ``demo/``       the object-relative demo extracted from it, with the simulated hand detector;
+3. ``bundle/``     the egocentric diffusion policy on the proliferated demo, its ensemble with the
+                   pretrained policies (``bundle/ensemble``) and its SAC fine controller (``bundle/fine``);
+4. ``baselines/``  a behaviour-cloning policy and a state-only policy on the same demo;
+5. ``results/``    every system evaluated with the paper's protocol -- 40 trials, the task's object
+                   variants in turn (pull-drawer 4 x 10, open-box and pour-seasoning 2 x 20) -- on
+                   seeds from ``EVAL_SEED + 1000 * seed``, never used in development or training;
+6. ``report.md``   the tables (systems and baselines as the paper's Table 1, the fine controllers as
+                   its Table 2, the ablations as its Table 3), ``plots/`` and ``rollout.mp4``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from egoshot.io import atomic_path
+
+EVAL_SEED = 50_000
+TRIALS = 40  # the paper's: 4 objects x 10 (pull-drawer), 2 x 20 (open-box, pour-seasoning)
+UNCONSTRAINED = 0.25  # m: the fine action's reach in the ablation without the 5 cm sphere
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    task: str = "pull-drawer"
+    preset: str = "quick"
+    seed: int = 0
+    trials: int = TRIALS
+    fine_steps: int = 20_000
+    ablations: bool = True
+
+
+def _stage(name: str, progress: bool) -> None:
+    if progress:
+        print(f"[{time.strftime('%H:%M:%S')}] {name}", flush=True)
+
+
+def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool = True) -> dict:
+    """Run every stage (see the module docstring); returns the evaluation JSON of the full system with
+    each baseline's under ``baselines`` and each ablation's under ``ablations``."""
+    import torch
+
+    from egoshot.control.executor import CoarseExecutor
+    from egoshot.data.extract import ExtractConfig, extract, write_demo
+    from egoshot.ensemble.build import build_ensemble, load_ensemble
+    from egoshot.policies.bundle import Bundle, train_bundle
+    from egoshot.policies.keypose import KeyposePolicy
+    from egoshot.refine.fine import FineConfig, FineController, ProportionalFine, train_fine
+    from egoshot.sim import make
+    from egoshot.sim.egocentric import SynthConfig, synthesize
+
+    out = Path(out)
+    if out.exists() and force:
+        import shutil
+
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    times = {}
+
+    def timed(name, fn, *args):
+        t = time.perf_counter()
+        result = fn(*args)
+        times[name] = round(time.perf_counter() - t, 1)
+        return result
+
+    rec, demo_path, bundle_path = out / "recording", out / "demo", out / "bundle"
+    if not (rec / "camera.json").is_file():
+        _stage("synthesising the egocentric recording", progress)
+        timed("synth", lambda: synthesize(SynthConfig(task=config.task, seed=config.seed), rec, force=True,
+                                          progress=progress))
+    if not (demo_path / "demo.json").is_file():
+        _stage("extracting the demo", progress)
+        demo = timed("extract", lambda: extract(rec, ExtractConfig(hands="simulated", seed=config.seed),
+                                                progress=progress))
+        write_demo(demo, rec, demo_path, force=True)
+
+    def trained(path: Path, **kwargs) -> Bundle:
+        if (path / "bundle.json").is_file():
+            return Bundle.load(path)
+        _stage(f"training {path.relative_to(out)}", progress)
+        resume = (path / "checkpoint").is_dir()
+        return timed(f"train {path.name}", lambda: train_bundle(
+            demo_path, path, preset=config.preset, seed=config.seed, resume=resume, force=not resume,
+            progress=progress, **kwargs))
+
+    bundle = trained(bundle_path)
+    if (bundle_path / "ensemble" / "ensemble.json").is_file():
+        ensemble = load_ensemble(bundle, bundle_path)
+    else:
+        _stage("building the ensemble (pretrained policies are trained once, then cached)", progress)
+        ensemble = timed("ensemble", lambda: build_ensemble(bundle, bundle_path, progress=progress))
+    env = make(config.task, robot="panda")
+    fine_path = bundle_path / "fine"
+    if (fine_path / "fine.json").is_file():
+        fine = FineController.load(fine_path)
+    else:
+        _stage("training the SAC fine controller", progress)
+        torch.set_num_threads(1)  # SAC's small networks: one thread is faster here
+        coarse = CoarseExecutor(bundle, seed=config.seed, policy=ensemble)
+        fine = timed("fine", lambda: train_fine(env, coarse, FineConfig(steps=config.fine_steps, seed=config.seed),
+                                                progress=progress))
+        fine.save(fine_path, overwrite=True)
+    bc = trained(out / "baselines" / "bc", policy_kind="bc")
+
+    systems = {  # name -> (group, executor factory)
+        "egoshot": ("system", lambda: CoarseExecutor(bundle, seed=config.seed, policy=ensemble, fine=fine)),
+        "single egocentric DP": ("baseline", lambda: CoarseExecutor(bundle, seed=config.seed)),
+        "behaviour cloning": ("baseline", lambda: CoarseExecutor(bc, seed=config.seed)),
+        "classical control": ("baseline", lambda: CoarseExecutor(bundle, policy=KeyposePolicy(bundle))),
+        "fine: none": ("fine", lambda: CoarseExecutor(bundle, seed=config.seed, policy=ensemble)),
+        "fine: classical": ("fine", lambda: CoarseExecutor(bundle, seed=config.seed, policy=ensemble,
+                                                           fine=ProportionalFine())),
+    }
+    if config.ablations:
+        state_only = trained(out / "baselines" / "state-only", encoder="none")
+        wide = FineController(fine.model, fine.config, radius=UNCONSTRAINED)
+        systems.update({
+            "w/o point cloud": ("ablation", lambda: CoarseExecutor(state_only, seed=config.seed, fine=fine)),
+            "w/o bagging": ("ablation", lambda: CoarseExecutor(bundle, seed=config.seed, fine=fine)),
+            "w/o keyframes": ("ablation", lambda: CoarseExecutor(bundle, seed=config.seed, policy=ensemble,
+                                                                 fine=fine, keyframes=False)),
+            "w/o action-space constraint": ("ablation", lambda: CoarseExecutor(bundle, seed=config.seed,
+                                                                               policy=ensemble, fine=wide)),
+        })
+    results = {}
+    for name, (group, factory) in systems.items():
+        path = out / "results" / f"{_slug(name)}.json"
+        if path.is_file():
+            results[name] = json.loads(path.read_text())
+            continue
+        _stage(f"evaluating {name} ({config.trials} trials)", progress)
+        results[name] = timed(f"eval {name}", _evaluate, env, factory(), name, group, config, progress)
+        path.parent.mkdir(exist_ok=True)
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps(results[name]))
+    _stage("writing the report", progress)
+    video = _rollout_video(env, systems["egoshot"][1](), config, out / "rollout.mp4")
+    env.close()
+    summary = {**results["egoshot"],
+               "baselines": {n: r for n, r in results.items() if systems[n][0] == "baseline"},
+               "fine_control": {n: r for n, r in results.items() if systems[n][0] == "fine"},
+               "ablations": {n: r for n, r in results.items() if systems[n][0] == "ablation"},
+               "seconds": {**times, "total": round(time.perf_counter() - t0, 1)}, "video": str(video)}
+    write_report(summary, results, systems, config, out)
+    with atomic_path(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(summary))
+    return summary
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-")
+
+
+def _evaluate(env, executor, name: str, group: str, config: RunConfig, progress: bool) -> dict:
+    from egoshot.evaluation import evaluate
+
+    summary = evaluate(env, executor, config.trials, EVAL_SEED + 1000 * config.seed, progress=progress,
+                       variants=list(env.task.variants))
+    return {**summary, "policy": name, "group": group}
+
+
+def _rollout_video(env, executor, config: RunConfig, path: Path) -> Path:
+    """One trial of the full system from the front camera, the seed after the evaluation's, and a plot
+    of its end-effector path (``plots/trajectory.png``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from egoshot.evaluation import rollout
+    from egoshot.video import write_mp4
+
+    frames, ee = [], []
+
+    def grab(e):
+        frames.append(e.render_rgb("front"))
+        ee.append(e.ee_T()[:3, 3].copy())
+
+    result = rollout(env, executor, EVAL_SEED + 1000 * config.seed + config.trials, on_step=grab)
+    write_mp4(path, frames, fps=env.metadata["render_fps"])
+    ee = np.array(ee)
+    fig, (top, side) = plt.subplots(1, 2, figsize=(9, 4))
+    top.plot(ee[:, 1], ee[:, 0])
+    for name, T in env.object_poses().items():  # the truth, for the picture only
+        top.plot(T[1, 3], T[0, 3], "o", label=name)
+    top.set(xlabel="y (m)", ylabel="x (m)", title="end effector, from above")
+    top.invert_xaxis()
+    top.legend(fontsize=7)
+    side.plot(np.arange(len(ee)) * env.control_dt, ee[:, 2])
+    side.set(xlabel="time (s)", ylabel="height (m)",
+             title=f"{result.length}/{len(env.task.subtasks)} subtasks ({result.variant})")
+    fig.tight_layout()
+    (path.parent / "plots").mkdir(exist_ok=True)
+    with atomic_path(path.parent / "plots" / "trajectory.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(summary: dict, results: dict, systems: dict, config: RunConfig, out: Path) -> Path:
+    """``report.md`` and ``plots/success.png``: the systems side by side, per subtask."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    subtasks = list(summary["subtasks"])
+
+    def table(names: list[str]) -> list[str]:
+        rows = ["| | " + " | ".join(subtasks) + " | Ave. Len. | Succ. Rate |",
+                "|---" * (len(subtasks) + 3) + "|"]
+        for n in names:
+            r = results[n]
+            rows.append(f"| {n} | " + " | ".join(str(r["subtasks"][s]) for s in subtasks)
+                        + f" | {r['average_length']:.2f} | {r['final_success_rate']:.2f} |")
+        return rows
+
+    group = lambda g: [n for n in results if systems[n][0] == g]  # noqa: E731
+    full = results["egoshot"]["final_success_rate"]
+    beaten = [n for n in group("baseline") if results[n]["final_success_rate"] >= full]
+    lines = [f"# egoshot run: {config.task}", "",
+             f"One synthetic egocentric demo (seed {config.seed}), preset {config.preset}; each system over "
+             f"{config.trials} trials (the task's variants in turn) on seeds from "
+             f"{EVAL_SEED + 1000 * config.seed}. Counts are trials that completed each subtask in order.", "",
+             "## Full system and baselines (as the paper's Table 1)", "", *table(group("system") + group("baseline")),
+             "", ("The full system beats every baseline." if not beaten else
+                  f"The full system does **not** beat: {', '.join(beaten)}."), ""]
+    if group("fine"):
+        lines += ["## Fine control (as the paper's Table 2): the ensemble's coarse actions refined by", "",
+                  *table(group("fine") + ["egoshot"]), ""]
+    if group("ablation"):
+        lines += ["## Ablations (as the paper's Table 3): the full system without one component", "",
+                  *table(["egoshot"] + group("ablation")), ""]
+        for n in group("ablation"):
+            delta = results[n]["final_success_rate"] - full
+            verdict = "helps" if delta < 0 else "does not help here (removing it does not lower success)"
+            lines.append(f"- {n[4:]}: success {results[n]['final_success_rate']:.2f} without it vs {full:.2f} "
+                         f"with it: it {verdict}.")
+        lines.append("")
+    lines += ["## Time", "", *[f"- {k}: {v} s" for k, v in summary["seconds"].items()], "",
+              "![success per subtask](plots/success.png)", "", "![a rollout's path](plots/trajectory.png)", "",
+              "That rollout of the full system: `rollout.mp4`.", ""]
+    (out / "plots").mkdir(exist_ok=True)
+    fig, ax = plt.subplots(figsize=(2 + 1.2 * len(subtasks), 4))
+    width = 0.8 / len(results)
+    for i, (n, r) in enumerate(results.items()):
+        ax.bar(np.arange(len(subtasks)) + i * width, [r["subtasks"][s] / r["episodes"] for s in subtasks], width,
+               label=n)
+    ax.set_xticks(np.arange(len(subtasks)) + 0.4 - width / 2, subtasks)
+    ax.set_ylabel("share of trials")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=6, ncol=2)
+    ax.set_title(f"{config.task}: subtasks completed in order")
+    fig.tight_layout()
+    with atomic_path(out / "plots" / "success.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+    path = out / "report.md"
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines))
+    return path
