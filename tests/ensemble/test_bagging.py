@@ -113,3 +113,21 @@ def test_ensemble_recomputes_the_weights_every_step():
         seen.append(ensemble.last_weights)
         assert torch.allclose(ensemble.last_weights, ensemble.weights(cloud))
     assert seen[0][0] > seen[0][1] and seen[1][1] > seen[1][0]  # each cloud favours its own prototype
+
+
+def test_ensemble_saves_inside_the_bundle_and_loads(tmp_path, pick_and_place_demo):
+    """Built from the bundle's own policy alone (no pretrained groups, for speed), the ensemble is saved
+    under bundle/ensemble and loads to the same weights for an observed cloud."""
+    from egoshot.data.proliferate import demo_phases
+    from egoshot.ensemble.build import build_ensemble, load_ensemble
+    from egoshot.policies.bundle import Bundle
+
+    phases = demo_phases(pick_and_place_demo)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(DiffusionConfig(n_points=64, down_dims=(16, 32), feature_dim=16, step_embed_dim=16))
+    bundle = Bundle(policy=policy, references=phases.references, clouds=phases.clouds, facing=phases.facing,
+                    keyposes=phases.keyposes())
+    built = build_ensemble(bundle, tmp_path, groups={}, morphology=MorphologyConfig(steps=5, n_points=64))
+    loaded = load_ensemble(bundle, tmp_path)
+    cloud = phases.clouds["cube"]
+    assert loaded.names == ["egocentric"] and torch.allclose(built.weights(cloud), loaded.weights(cloud))

@@ -24,6 +24,7 @@ from egoshot.errors import UserError
 from egoshot.io import atomic_folder
 from egoshot.policies.diffusion.modeling import DiffusionPolicy
 from egoshot.policies.pretrained import PretrainConfig, pretrained_folder, pretrained_policy
+from egoshot.policies.training import PRESETS
 
 PRETRAINED_GROUPS = {"pick-place": ("reach", "grasp", "place"), "articulated": ("pull", "rotate")}
 EGOCENTRIC = "egocentric"
@@ -36,12 +37,14 @@ def _prototype(encoder: MorphologyEncoder, clouds: list[np.ndarray]) -> torch.Te
 
 def build_ensemble(bundle, bundle_path: str | Path, cache: Path | None = None,
                    morphology: MorphologyConfig = MorphologyConfig(), progress: bool = False,
-                   groups: dict[str, tuple[str, ...]] = PRETRAINED_GROUPS) -> Ensemble:
-    """Train (or load from the cache) the pretrained members and the morphology encoder, and save the
-    ensemble into ``bundle_path/ensemble``."""
+                   groups: dict[str, tuple[str, ...]] = PRETRAINED_GROUPS, preset: str = "quick",
+                   demos_per_kind: int = PretrainConfig.demos_per_kind) -> Ensemble:
+    """Train (or load from the cache) the pretrained members (with the training ``preset``) and the
+    morphology encoder, and save the ensemble into ``bundle_path/ensemble``."""
     members, member_clouds = {}, {}
     for name, kinds in groups.items():
-        config = PretrainConfig(kinds=kinds, policy=bundle.policy.config)
+        config = PretrainConfig(kinds=kinds, policy=bundle.policy.config, train=PRESETS[preset],
+                                demos_per_kind=demos_per_kind)
         members[name] = pretrained_policy(config, cache, progress)
         member_clouds[name] = [c for d in sorted((pretrained_folder(config, cache) / "data").iterdir())
                                for c in Demo.load(d).clouds.values()]

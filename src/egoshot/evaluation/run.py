@@ -54,6 +54,7 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     from egoshot.control.executor import CoarseExecutor
     from egoshot.data.extract import ExtractConfig, extract, write_demo
     from egoshot.ensemble.build import build_ensemble, load_ensemble
+    from egoshot.ensemble.morphology import MorphologyConfig
     from egoshot.policies.bundle import Bundle, train_bundle
     from egoshot.policies.keypose import KeyposePolicy
     from egoshot.refine.fine import FineConfig, FineController, ProportionalFine, train_fine
@@ -100,7 +101,10 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
         ensemble = load_ensemble(bundle, bundle_path)
     else:
         _stage("building the ensemble (pretrained policies are trained once, then cached)", progress)
-        ensemble = timed("ensemble", lambda: build_ensemble(bundle, bundle_path, progress=progress))
+        smoke = config.preset == "smoke"
+        ensemble = timed("ensemble", lambda: build_ensemble(
+            bundle, bundle_path, progress=progress, preset=config.preset, demos_per_kind=2 if smoke else 20,
+            morphology=MorphologyConfig(steps=20) if smoke else MorphologyConfig()))
     env = make(config.task, robot="panda")
     fine_path = bundle_path / "fine"
     if (fine_path / "fine.json").is_file():
