@@ -60,7 +60,7 @@ def test_resume_equals_uninterrupted(episodes, tmp_path):
     for (k, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
         assert torch.equal(a, b), k
     with pytest.raises(UserError, match="another training or policy config"):
-        train(DiffusionPolicy(SMALL), data, replace(config, lr=1e-3), tmp_path / "part", resume=True, progress=False)
+        train(DiffusionPolicy(SMALL), data, replace(config, lr=3e-4), tmp_path / "part", resume=True, progress=False)
 
 
 def test_bundle_round_trip_and_cli_errors(pick_and_place_demo, tmp_path, capsys):
