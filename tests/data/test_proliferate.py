@@ -30,7 +30,7 @@ def test_episode_is_the_demo_in_each_reference_frame(demo):
     in its phase's reference frame is the demo's pose there, scaled; the state carries it, and the
     actions integrate to the next pose."""
     config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), turn=0.0, dwell=0, max_speed=np.inf,
-                                 max_angular_speed=np.inf)
+                                 max_angular_speed=np.inf, join=np.inf)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(0)
     episodes = [e for e in (make_episode(phases, config, rng) for _ in range(10)) if e is not None]
@@ -58,7 +58,7 @@ def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
     """With the box swung around the cube, moved and turned, each phase's second half
     is still exactly the demo's motion relative to its reference (the first half bends from where the
     previous phase ended)."""
-    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=np.inf, max_angular_speed=np.inf)
+    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=np.inf, max_angular_speed=np.inf, join=np.inf)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(1)
     ep = next(e for e in (make_episode(phases, config, rng) for _ in range(20)) if e is not None)
@@ -85,6 +85,37 @@ def test_episodes_keep_to_the_robots_pace_along_the_demos_path(demo):
     for p in fast_ep.T_world_ee[:, :3, 3]:
         assert np.linalg.norm(slow - p, axis=1).min() < 1e-9
     assert list(np.unique(slow_ep.phase)) == list(np.unique(fast_ep.phase))
+
+
+def test_the_robot_joins_the_first_phase_near_its_end(demo):
+    """The person's hand came from afar; the robot comes from its start pose and joins the demo's first
+    phase only where it is within ``join`` of that phase's end."""
+    config = ProliferationConfig(dwell=0, join=0.05)
+    phases = demo_phases(demo, config.dt, config.dwell)
+    ep = next(e for e in (make_episode(phases, config, np.random.default_rng(i)) for i in range(30)) if e is not None)
+    T = np.linalg.inv(ep.T_world_obj[phases.references[0]]) @ ep.T_world_ee[ep.demo_start]
+    end = phases.in_frame(phases.references[0], [np.flatnonzero(phases.phase == 0)[-1]])[0]
+    assert np.linalg.norm(T[:3, 3] - ep.scale * end[:3, 3]) <= ep.scale * config.join + 1e-9
+    assert list(np.unique(ep.phase)) == list(range(phases.n_events + 1))
+
+
+def test_a_rolled_hand_grasp_becomes_a_level_robot_grasp(demo):
+    """A hand that pinched the cube rolled 30 deg: the episode closes with level jaws (as the executor
+    does), at the demo's place, and the carry starts from there."""
+    from egoshot.data.proliferate import robot_grasp
+
+    config = ProliferationConfig(dwell=1)
+    phases = demo_phases(demo, config.dt, config.dwell)
+    roll = geo.make_T(geo.axis_angle_to_matrix([np.radians(30), 0.0, 0.0]))  # tilts the closing axis (y)
+    phases.T_obj_gripper = phases.T_obj_gripper @ roll
+    key = phases.keyposes()[0]
+    assert abs(key[2, 1]) > 0.3  # the hand's jaws are not level
+    ep = next(e for e in (make_episode(phases, config, np.random.default_rng(i)) for i in range(30)) if e is not None)
+    j = int(np.argmax(np.diff(ep.action[:, 6]) != 0)) + 1  # the event's step
+    T = np.linalg.inv(ep.T_world_obj["cube"]) @ ep.T_world_ee[j]
+    assert abs(T[2, 1]) < 1e-6  # level
+    expected = robot_grasp(key, phases.clouds["cube"])
+    assert np.allclose(T[:3, 3], ep.scale * expected[:3, 3], atol=0.01)
 
 
 def test_gripper_commands_and_dwell(demo):

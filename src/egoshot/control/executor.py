@@ -25,11 +25,10 @@ import torch
 
 from egoshot import geometry as geo
 from egoshot.control.safety import ArmGuard, Limits
-from egoshot.data.proliferate import state_vector
+from egoshot.data.proliferate import robot_grasp, state_vector
 from egoshot.errors import UserError
 from egoshot.perception.registration import register_upright
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
-from egoshot.perception.tracking import PORTABLE_SIZE
 from egoshot.policies.encoders import sample_points
 
 CAMERAS = ("front", "side")
@@ -178,23 +177,10 @@ class CoarseExecutor:
         return False
 
     def _keypose(self) -> np.ndarray:
-        """The event's pose in the reference frame.  A pinch on a free-standing object below its middle
-        squeezes it out instead of lifting it, so a close on a portable object is raised to at least
-        half its observed height (the demo's pose is a few mm off: the hand is seen, not measured),
-        and made level."""
-        key = self.bundle.keyposes[self.phase].copy()
-        cloud = self.clouds[self.reference].numpy()
-        if not self.closed and np.ptp(cloud[:, :2], axis=0).max() < PORTABLE_SIZE:
-            key[2, 3] = max(key[2, 3], 0.5 * cloud[:, 2].max())
-            # A hand's pinch may roll; jaws closing on a standing object must close level, or they
-            # squeeze it out: the closing axis (y) is put in the table plane, the approach kept.
-            y = key[:3, 1] - key[2, 1] * np.array([0.0, 0.0, 1.0])
-            if np.linalg.norm(y) > 1e-6:
-                y /= np.linalg.norm(y)
-                z = key[:3, 2] - (key[:3, 2] @ y) * y
-                z /= np.linalg.norm(z)
-                key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
-        return key
+        """The event's pose in the reference frame; a close on a portable object as a parallel gripper
+        closes (``robot_grasp``: raised to half its observed height, jaws level), as in training."""
+        key = self.bundle.keyposes[self.phase]
+        return key.copy() if self.closed else robot_grasp(key, self.clouds[self.reference].numpy())
 
     def _event(self, closed: bool) -> None:
         """The gripper acts: the next phase, with its own reference frame, so plan afresh."""

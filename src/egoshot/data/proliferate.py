@@ -48,7 +48,9 @@ class ProliferationConfig:
     start: tuple[float, float, float] = (0.35, 0.0, 0.35)  # robot's start: ee position (base frame), pointing down
     start_jitter: float = 0.03  # m
     reach: tuple[tuple[float, ...], ...] = ((0.15, -0.45, 0.0), (0.85, 0.45, 0.6))  # base frame; z 0: table
-    approach_speed: float = 0.12  # m/s from the start pose to the demo's first pose
+    approach_speed: float = 0.12  # m/s from the start pose to where the robot joins the demo:
+    join: float = 0.15  # m: its first phase's first pose this close to that phase's end (the person's hand
+    #                     came from wherever it was; the robot comes from its start pose)
     # The demo's path at the robot's pace: a person moves faster than the arm may (the executor caps it
     # at 0.25 m/s, 1.5 rad/s); faster steps are split, so that every action is one the arm can follow.
     max_speed: float = 0.2  # m/s
@@ -208,6 +210,26 @@ def _interpolate_poses(t: np.ndarray, T: np.ndarray, times: np.ndarray) -> np.nd
     return out
 
 
+def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """The pose a parallel gripper closes at, for a hand's grasp pose ``key`` on a free-standing portable
+    object (``cloud`` in the same frame, z up from the table).  A pinch below the object's middle
+    squeezes it out instead of lifting it, so the pose is raised to at least half the object's height
+    (the demo's pose is a few mm off: the hand is seen, not measured); and a hand's pinch may roll, but
+    jaws closing on a standing object must close level: the closing axis (y) is put in the table plane,
+    the approach kept.  Other grasps are the hand's."""
+    if np.ptp(cloud[:, :2], axis=0).max() >= PORTABLE_SIZE:
+        return key
+    key = key.copy()
+    key[2, 3] = max(key[2, 3], 0.5 * cloud[:, 2].max())
+    y = key[:3, 1] - key[2, 1] * np.array([0.0, 0.0, 1.0])
+    if np.linalg.norm(y) > 1e-6:
+        y /= np.linalg.norm(y)
+        z = key[:3, 2] - (key[:3, 2] @ y) * y
+        z /= np.linalg.norm(z)
+        key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    return key
+
+
 def state_vector(T_ref_ee: np.ndarray, closed: bool, progress: float) -> np.ndarray:
     """What the policy knows of the robot: ee pose in the reference frame, gripper command, events done."""
     return np.concatenate([T_ref_ee[:3, 3], geo.rot6d_from_matrix(T_ref_ee[:3, :3]), [float(closed), progress]])
@@ -229,9 +251,9 @@ def _scaled(T: np.ndarray, s: float) -> np.ndarray:
 
 
 def _blend(T: np.ndarray, T_was: np.ndarray, T_is: np.ndarray, n: int) -> np.ndarray:
-    """Poses T (S, 4, 4) bent by the offset from T_is to T_was (where the last pose was, and where this
-    phase's frame puts it), in full over the still samples it starts with (the dwell), then fading
-    out over n samples."""
+    """Poses T (S, 4, 4) bent by the offset from T_is to T_was (where the phase's first pose happens, and
+    where this phase's frame puts it), in full over the still samples it starts with (the event and
+    its dwell), then fading out over n samples."""
     out = T.copy()
     dp = T_was[:3, 3] - T_is[:3, 3]
     dr = geo.matrix_to_axis_angle(T_was[:3, :3] @ T_is[:3, :3].T)
@@ -249,6 +271,34 @@ def _approach(T_from: np.ndarray, T_to: np.ndarray, n: int) -> np.ndarray:
     out = np.tile(np.eye(4), (n, 1, 1))
     out[:, :3, :3] = rots
     out[:, :3, 3] = T_from[:3, 3] + s[:, None] * (T_to[:3, 3] - T_from[:3, 3])
+    return out
+
+
+def _grasp_as_robot(T: np.ndarray, phases: DemoPhases, kept: np.ndarray, T_world: dict, s: float) -> np.ndarray:
+    """World poses T (one per ``kept`` demo sample) bent so that each close on a portable object happens
+    at the pose the executor closes at (``robot_grasp``): in full at the event and its dwell, fading in
+    over the samples before and out over those after it (half the neighbouring phases each)."""
+    out = T.copy()
+    ph = phases.phase[kept]
+    for k in range(phases.n_events):
+        if not np.any(ph == k + 1) or not phases.closed[np.flatnonzero(phases.phase == k + 1)[0]]:
+            continue  # an opening, or a phase left out
+        ref = phases.references[k]
+        at = np.flatnonzero(ph == k + 1)
+        still = at[np.all(np.isclose(out[at], out[at[0]], atol=1e-12), axis=(1, 2))]  # the event and its dwell
+        T_ref = T_world[ref]
+        key = np.linalg.inv(T_ref) @ out[still[0]]
+        goal = T_ref @ robot_grasp(key, phases.clouds[ref] * s)
+        dp = goal[:3, 3] - out[still[0], :3, 3]
+        dr = geo.matrix_to_axis_angle(goal[:3, :3] @ out[still[0], :3, :3].T)
+        before, after = np.flatnonzero(ph == k), at[len(still):]
+        weights = {i: 1.0 for i in still}
+        for side, n in ((before[::-1], max(1, len(before) // 2)), (after, max(1, len(after) // 2))):
+            for m, i in enumerate(side[:n]):
+                weights[i] = 0.5 * (1 + np.cos(np.pi * (m + 1) / (n + 1)))
+        for i, a in weights.items():
+            out[i, :3, 3] += a * dp
+            out[i, :3, :3] = geo.axis_angle_to_matrix(a * dr) @ out[i, :3, :3]
     return out
 
 
@@ -309,25 +359,32 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     if _overlap(T_world, phases.clouds, s, config.clearance):
         return None
     # The world trajectory, phase by phase, at the robot's pace.
-    parts, last = [], None
+    parts = []
+    first = np.flatnonzero(phases.phase == 0)
+    if len(first):
+        T0 = phases.in_frame(phases.references[0], first)
+        near = np.linalg.norm(T0[:, :3, 3] - T0[-1, :3, 3], axis=1) <= config.join
+        first = first[int(np.argmax(near)):]  # from the first sample within ``join`` of the phase's end
     for k in range(phases.n_events + 1):
-        idx = np.flatnonzero(phases.phase == k)
+        idx = first if k == 0 else np.flatnonzero(phases.phase == k)
         if not len(idx):
             continue
         T_ref = T_world[phases.references[k]]
         P = T_ref @ _scaled(phases.in_frame(phases.references[k], idx), s)
-        if parts:  # the previous phase's last sample, as this phase's frame places it
-            T_is = T_ref @ _scaled(phases.in_frame(phases.references[k], [last])[0], s)
-            P = _blend(P, parts[-1][-1], T_is, max(1, len(idx) // 2))
+        if parts:  # the event that starts this phase happens where the previous phase's frame puts it
+            prev = phases.references[k - 1]
+            T_event = T_world[prev] @ _scaled(phases.in_frame(prev, [idx[0]])[0], s)
+            P = _blend(P, T_event, P[0], max(1, len(idx) // 2))
         parts.append(P)
-        last = idx[-1]
-    T_ee, source = _retime(np.concatenate(parts), config.max_speed * config.dt, config.max_angular_speed * config.dt)
+    kept = np.concatenate([first, np.flatnonzero(phases.phase > 0)])  # the demo samples in parts, in order
+    T_ee = _grasp_as_robot(np.concatenate(parts), phases, kept, T_world, s)
+    T_ee, source = _retime(T_ee, config.max_speed * config.dt, config.max_angular_speed * config.dt)
     start = geo.make_T(np.diag([1.0, -1.0, -1.0]),
                        np.asarray(config.start) + rng.uniform(-config.start_jitter, config.start_jitter, 3))
     n_app = max(2, int(np.ceil(np.linalg.norm(T_ee[0, :3, 3] - start[:3, 3]) / config.approach_speed / config.dt)))
     T_ee = np.concatenate([_approach(start, T_ee[0], n_app), T_ee])
-    phase = np.concatenate([np.zeros(n_app, int), phases.phase[source]])
-    closed = np.concatenate([np.zeros(n_app, bool), phases.closed[source]])
+    phase = np.concatenate([np.zeros(n_app, int), phases.phase[kept[source]]])
+    closed = np.concatenate([np.zeros(n_app, bool), phases.closed[kept[source]]])
     lo, hi = (np.asarray(b) for b in config.reach)
     if np.any(T_ee[:, :3, 3] < lo) or np.any(T_ee[:, :3, 3] > hi):
         return None

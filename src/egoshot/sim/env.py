@@ -56,6 +56,8 @@ class Task(ABC):
     subtasks: ClassVar[tuple[str, ...]]
     variants: ClassVar[tuple[str, ...]]  # object variants; they differ in shape or size
     objects: ClassVar[tuple[str, ...]]  # bodies whose poses and point clouds are observed
+    # Control steps per trial: time for a robot at its safe pace (0.2-0.25 m/s) to follow a human's demo
+    # of the task, which a person does about twice as fast (pull-drawer: 20 s by hand, ~35 s by robot).
     max_steps: ClassVar[int] = 500
     description: ClassVar[str] = ""
 

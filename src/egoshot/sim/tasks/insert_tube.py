@@ -136,7 +136,7 @@ class InsertTube(Task):
     subtasks = ("Pick", "Place")
     variants = tuple(TUBES)
     objects = ("tube", "mug")
-    max_steps = 450
+    max_steps = 600
     description = "Pick a tube lying on the table and insert it upright into a mug."
 
     def build(self, spec: mujoco.MjSpec, variant: str) -> None:

@@ -80,7 +80,7 @@ class OpenBox(Task):
     subtasks = ("Reach", "Open", "Release", "Grab", "Place")
     variants = OBJECTS
     objects = ("box", "box_lid", "object")
-    max_steps = 600
+    max_steps = 800
     description = "Open a hinged case by its lid tab, then pick up an object and put it in the case."
 
     # -- scene ---------------------------------------------------------------------------------

@@ -97,7 +97,7 @@ class OpenDrawer(Task):
     subtasks = ("Pick", "Place")
     variants = tuple(CABINETS)
     objects = ("cabinet", "cabinet_door")
-    max_steps = 300
+    max_steps = 400
     description = "Grasp the handle of a cabinet's hinged door and pull the door open past 60 degrees."
 
     # -- scene -----------------------------------------------------------------------------------

@@ -114,7 +114,7 @@ class PourSeasoning(Task):
     subtasks = ("Grab", "Move", "Pour", "Place")
     variants = tuple(CONTAINERS)
     objects = ("container", "plate")
-    max_steps = 500
+    max_steps = 700
     description = "Grab a seasoning container, pour its grains onto a plate, then place it back upright."
 
     # -- scene ---------------------------------------------------------------------------------

@@ -104,7 +104,7 @@ class PullDrawer(Task):
     subtasks = ("Reach", "Pull", "Leave", "Grab", "Place")
     variants = tuple(PARTS)
     objects = ("part", "cabinet", "drawer")
-    max_steps = 450
+    max_steps = 800
     description = "Pull out the drawer under a cabinet shelf, pick the object on the table, put it in the drawer."
 
     # -- scene ---------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ class ScaleGrape(Task):
     subtasks = ("Pick", "Place")
     variants = tuple(GRAPES)
     objects = ("grape", "scale")
-    max_steps = 300
+    max_steps = 400
     description = "Pick a small grape and place it on a scale (reading from a touch sensor)."
 
     def build(self, spec: mujoco.MjSpec, variant: str) -> None:
