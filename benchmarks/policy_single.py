@@ -5,8 +5,8 @@ simulated hand detector (not the ground truth), train a DP3-encoder diffusion po
 proliferated demo (``train_bundle``, preset quick), and evaluate it with the coarse executor over
 ``--episodes`` trials on environment seeds from 1000 (never used in training or development), the
 task's object variants cycled.  Prints one JSON line: per task final success rate, average length,
-subtask counts, training and evaluation time.  A task whose extraction fails is reported with its
-message.
+subtask counts, training and evaluation time.  A task whose extraction or training fails is reported
+with its message.
 Run: .venv/bin/python benchmarks/policy_single.py [--tasks ...] [--episodes 50] [--preset quick] [--jobs 1]
 """
 
@@ -42,7 +42,10 @@ def one(task: str, episodes: int, preset: str, seed: int, tmp: str, threads: int
     except UserError as e:
         return {**row, "error": f"extraction: {e}"}
     t0 = time.perf_counter()
-    bundle = train_bundle(demo, out, preset=preset, seed=seed, progress=False)
+    try:
+        bundle = train_bundle(demo, out, preset=preset, seed=seed, progress=False)
+    except UserError as e:  # e.g. a demo whose motion does not fit the robot's workspace
+        return {**row, "error": f"training: {e}"}
     row.update(train_seconds=round(time.perf_counter() - t0, 1), episodes_trained=bundle.meta["episodes"],
                references=bundle.references)
     env = make(task, robot="panda")
