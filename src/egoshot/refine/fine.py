@@ -132,5 +132,24 @@ def train_fine(task_env, executor, config: FineConfig = FineConfig(), progress: 
     model = SAC("MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
                 learning_starts=config.learning_starts, batch_size=config.batch_size, gamma=config.gamma,
                 policy_kwargs={"net_arch": list(config.net_arch)}, seed=config.seed, device="cpu", verbose=0)
-    model.learn(total_timesteps=config.steps, progress_bar=progress)
+    model.learn(total_timesteps=config.steps, callback=_progress(config.steps) if progress else None)
     return FineController(model, config)
+
+
+def _progress(total: int):
+    """A tqdm bar over SAC's environment steps (stable-baselines3's own needs ``rich``)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    class Bar(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, desc="SAC", unit="step", leave=False)
+
+        def _on_step(self) -> bool:
+            self.bar.update(1)
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    return Bar()
