@@ -5,7 +5,7 @@ TASK ?= pull-drawer
 
 .PHONY: run test bench setup
 run: $(VENV)/.installed
-	$(VENV)/bin/egoshot sim experts --task $(TASK) --episodes 10 --seed 0
+	$(VENV)/bin/egoshot run --task $(TASK) --preset quick
 
 test: $(VENV)/.installed
 	$(VENV)/bin/python -m pytest -n 2 -q
