@@ -30,7 +30,7 @@ def test_episode_is_the_demo_in_each_reference_frame(demo):
     in its phase's reference frame is the demo's pose there, scaled; the state carries it, and the
     actions integrate to the next pose."""
     config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), turn=0.0, dwell=0, max_speed=np.inf,
-                                 max_angular_speed=np.inf, join=np.inf)
+                                 max_angular_speed=np.inf, join=np.inf, robot_grasps=False)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(0)
     episodes = [e for e in (make_episode(phases, config, rng) for _ in range(10)) if e is not None]
@@ -58,7 +58,8 @@ def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
     """With the box swung around the cube, moved and turned, each phase's second half
     is still exactly the demo's motion relative to its reference (the first half bends from where the
     previous phase ended)."""
-    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=np.inf, max_angular_speed=np.inf, join=np.inf)
+    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=np.inf, max_angular_speed=np.inf, join=np.inf,
+                                 robot_grasps=False)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(1)
     ep = next(e for e in (make_episode(phases, config, rng) for _ in range(20)) if e is not None)

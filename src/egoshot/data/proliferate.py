@@ -30,6 +30,7 @@ from egoshot.perception.tracking import PORTABLE_SIZE
 
 COARSE_DT = 0.5  # s: one coarse action; the fine controller (and the robot's control step) runs 10x faster
 CARRIED = 0.03  # m: an object that moved this much while gripped was carried
+TIP_BELOW, TABLE_GAP = 0.007, 0.003  # m: where fingertips closing from above go (see robot_grasp)
 STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gripper closed (1), progress (1)
 
 
@@ -56,6 +57,7 @@ class ProliferationConfig:
     max_speed: float = 0.2  # m/s
     max_angular_speed: float = 1.0  # rad/s
     dwell: int = 1  # coarse steps still at each gripper event, for the gripper to act
+    robot_grasps: bool = True  # closes on portable objects bent onto ``robot_grasp``'s pose
     jitter: float = 0.002  # m: per-point noise of the clouds
     dropout: float = 0.3  # up to this share of each cloud's points dropped
     n_points: int = 512
@@ -212,15 +214,21 @@ def _interpolate_poses(t: np.ndarray, T: np.ndarray, times: np.ndarray) -> np.nd
 
 def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     """The pose a parallel gripper closes at, for a hand's grasp pose ``key`` on a free-standing portable
-    object (``cloud`` in the same frame, z up from the table).  A pinch below the object's middle
-    squeezes it out instead of lifting it, so the pose is raised to at least half the object's height
-    (the demo's pose is a few mm off: the hand is seen, not measured); and a hand's pinch may roll, but
-    jaws closing on a standing object must close level: the closing axis (y) is put in the table plane,
-    the approach kept.  Other grasps are the hand's."""
+    object (``cloud`` in the same frame, z up from the table); the demo's pose is a few mm off (the
+    hand is seen, not measured), and a hand is not a gripper.  The pads must cover the object's middle,
+    or the pinch squeezes it out instead of lifting it: from above, the fingertips (the ee point) go
+    ``TIP_BELOW`` under the middle (never closer than ``TABLE_GAP`` to the table); from the side, the
+    pose is raised to at least the middle.  And a hand's pinch may roll, but jaws closing on a standing
+    object must close level: the closing axis (y) is put in the table plane, the approach kept.  Other
+    grasps are the hand's."""
     if np.ptp(cloud[:, :2], axis=0).max() >= PORTABLE_SIZE:
         return key
     key = key.copy()
-    key[2, 3] = max(key[2, 3], 0.5 * cloud[:, 2].max())
+    middle = 0.5 * cloud[:, 2].max()
+    if key[2, 2] < -np.cos(np.radians(45)):  # approaching from above
+        key[2, 3] = max(middle - TIP_BELOW, TABLE_GAP)
+    else:
+        key[2, 3] = max(key[2, 3], middle)
     y = key[:3, 1] - key[2, 1] * np.array([0.0, 0.0, 1.0])
     if np.linalg.norm(y) > 1e-6:
         y /= np.linalg.norm(y)
@@ -377,7 +385,9 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
             P = _blend(P, T_event, P[0], max(1, len(idx) // 2))
         parts.append(P)
     kept = np.concatenate([first, np.flatnonzero(phases.phase > 0)])  # the demo samples in parts, in order
-    T_ee = _grasp_as_robot(np.concatenate(parts), phases, kept, T_world, s)
+    T_ee = np.concatenate(parts)
+    if config.robot_grasps:
+        T_ee = _grasp_as_robot(T_ee, phases, kept, T_world, s)
     T_ee, source = _retime(T_ee, config.max_speed * config.dt, config.max_angular_speed * config.dt)
     start = geo.make_T(np.diag([1.0, -1.0, -1.0]),
                        np.asarray(config.start) + rng.uniform(-config.start_jitter, config.start_jitter, 3))
