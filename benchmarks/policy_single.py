@@ -34,7 +34,7 @@ def one(task: str, episodes: int, preset: str, seed: int, tmp: str, threads: int
     from egoshot.sim.egocentric import SynthConfig, synthesize
 
     torch.set_num_threads(threads)
-    rec, demo, out = (Path(tmp) / f"{task}.{kind}" for kind in ("rec", "demo", "bundle"))
+    rec, demo, out = (Path(tmp) / task / kind for kind in ("recording", "demo", "bundle"))  # egoshot run's layout
     row = {"task": task}
     synthesize(SynthConfig(task=task, seed=0, camera_motion="calm"), rec, progress=False)
     try:
@@ -66,12 +66,14 @@ def main() -> None:
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=1, help="tasks at a time (each then gets 2 // jobs threads)")
+    ap.add_argument("--out", default=None, help="keep each task's recording, demo and bundle in OUT/<task> "
+                    "(the layout of `egoshot run --out OUT/<task>`, which then reuses them); default: discarded")
     args = ap.parse_args()
     threads = max(1, 2 // args.jobs)
     with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(args.jobs) as pool:
         n = len(args.tasks)
-        rows = list(pool.map(one, args.tasks, [args.episodes] * n, [args.preset] * n, [args.seed] * n, [tmp] * n,
-                             [threads] * n))
+        rows = list(pool.map(one, args.tasks, [args.episodes] * n, [args.preset] * n, [args.seed] * n,
+                             [args.out or tmp] * n, [threads] * n))
     targets = {"scale-grape": 0.6, "pull-drawer": 0.6}
     met = all(next((r.get("final_success_rate", 0) for r in rows if r["task"] == t), None) is not None
               and next(r.get("final_success_rate", 0) for r in rows if r["task"] == t) >= v
