@@ -30,6 +30,7 @@ from egoshot.errors import UserError
 from egoshot.perception.registration import register_upright
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
 from egoshot.policies.encoders import sample_points
+from egoshot.refine.fine import fine_observation
 
 CAMERAS = ("front", "side")
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
@@ -177,8 +178,8 @@ class CoarseExecutor:
         return False
 
     def _keypose(self) -> np.ndarray:
-        """The event's pose in the reference frame; a close on a portable object as a parallel gripper
-        closes (``robot_grasp``: raised to half its observed height, jaws level), as in training."""
+        """The event's pose in the reference frame; a close on a portable object where a parallel gripper
+        closes (``robot_grasp``, on the observed cloud), as proliferation trained it."""
         key = self.bundle.keyposes[self.phase]
         return key.copy() if self.closed else robot_grasp(key, self.clouds[self.reference].numpy())
 
@@ -197,8 +198,6 @@ class CoarseExecutor:
         return (self.T_world[self.reference] @ self._keypose())[:3, 3]
 
     def fine_observation(self) -> np.ndarray:
-        from egoshot.refine.fine import fine_observation
-
         return fine_observation(self.T_world[self.reference][:3, :3], self.env.ee_T()[:3, 3], self.target[:3, 3],
                                 self.p_target(), self.closed, self.phase / max(1, self.bundle.n_events),
                                 (self.tick % self.ticks_per_step) / self.ticks_per_step)
