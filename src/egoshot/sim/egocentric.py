@@ -90,7 +90,7 @@ def simulate_take(env: TaskEnv, seed: int, fps: float, max_attempts: int = 10) -
                 wp.pose = wp.pose.copy()
                 wp.pose[:3, 3] += grasp_shift
         # How they get there: a slow wander off the straight path, fading near each waypoint.
-        wander_t = np.arange(env.task.max_steps + 1) * CONTROL_DT
+        wander_t = np.arange(env.task.human_steps + 1) * CONTROL_DT
         wander = WANDER_SPEED * np.stack([_smooth_noise(rng, wander_t, (0.2, 0.6)) for _ in range(3)], axis=1)
         smoothed = np.zeros(7)
         env.physics_hook = sampler
@@ -104,7 +104,7 @@ def simulate_take(env: TaskEnv, seed: int, fps: float, max_attempts: int = 10) -
                 smoothed[:6] += (a[:6] - smoothed[:6]) * min(1.0, env.model.opt.timestep * env.n_substeps / 0.15)
                 smoothed[6] = a[6]
                 obs, _, terminated, truncated, info = env.step(smoothed)
-                if terminated or truncated:
+                if terminated or truncated or env.steps >= env.task.human_steps:
                     break
             # Hold still a moment after the last subtask, as people do before stopping the recording.
             for _ in range(int(0.5 * 20)):

@@ -59,6 +59,9 @@ class Task(ABC):
     # Control steps per trial: time for a robot at its safe pace (0.2-0.25 m/s) to follow a human's demo
     # of the task, which a person does about twice as fast (pull-drawer: 20 s by hand, ~35 s by robot).
     max_steps: ClassVar[int] = 500
+    # The synthetic person's time limit for one take (``sim.egocentric``): recordings depend on it, so it
+    # stays put when the robot's limit changes.
+    human_steps: ClassVar[int] = 500
     description: ClassVar[str] = ""
 
     @abstractmethod

@@ -137,6 +137,7 @@ class InsertTube(Task):
     variants = tuple(TUBES)
     objects = ("tube", "mug")
     max_steps = 600
+    human_steps = 450
     description = "Pick a tube lying on the table and insert it upright into a mug."
 
     def build(self, spec: mujoco.MjSpec, variant: str) -> None:

@@ -81,6 +81,7 @@ class OpenBox(Task):
     variants = OBJECTS
     objects = ("box", "box_lid", "object")
     max_steps = 800
+    human_steps = 600
     description = "Open a hinged case by its lid tab, then pick up an object and put it in the case."
 
     # -- scene ---------------------------------------------------------------------------------

@@ -98,6 +98,7 @@ class OpenDrawer(Task):
     variants = tuple(CABINETS)
     objects = ("cabinet", "cabinet_door")
     max_steps = 400
+    human_steps = 300
     description = "Grasp the handle of a cabinet's hinged door and pull the door open past 60 degrees."
 
     # -- scene -----------------------------------------------------------------------------------

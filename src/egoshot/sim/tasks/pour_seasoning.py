@@ -115,6 +115,7 @@ class PourSeasoning(Task):
     variants = tuple(CONTAINERS)
     objects = ("container", "plate")
     max_steps = 700
+    human_steps = 500
     description = "Grab a seasoning container, pour its grains onto a plate, then place it back upright."
 
     # -- scene ---------------------------------------------------------------------------------

@@ -105,6 +105,7 @@ class PullDrawer(Task):
     variants = tuple(PARTS)
     objects = ("part", "cabinet", "drawer")
     max_steps = 800
+    human_steps = 450
     description = "Pull out the drawer under a cabinet shelf, pick the object on the table, put it in the drawer."
 
     # -- scene ---------------------------------------------------------------------------------

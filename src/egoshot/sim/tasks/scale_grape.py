@@ -29,6 +29,7 @@ class ScaleGrape(Task):
     variants = tuple(GRAPES)
     objects = ("grape", "scale")
     max_steps = 400
+    human_steps = 300
     description = "Pick a small grape and place it on a scale (reading from a touch sensor)."
 
     def build(self, spec: mujoco.MjSpec, variant: str) -> None:
