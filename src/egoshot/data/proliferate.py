@@ -6,10 +6,10 @@ object, the object it puts it down on (the nearest one at the release); a fixed 
 turns stays the reference.  In its reference frame a phase's trajectory does not depend on where the
 objects stand, so a new episode places the objects anew -- the first one in front of the robot,
 turned to face it as it faced the person, the others swung around it, moved and turned (the robot's
-world may turn them any way) -- scales them, and rebuilds the world
-trajectory phase by phase: each phase mapped through its reference's new pose, blended into the
-previous phase's end over its first half, after an approach from the robot's start pose, and
-retimed to the robot's pace.  Episodes out of reach or through the table are dropped.
+world may turn them any way) -- scales them, and rebuilds the world trajectory phase by phase: each
+phase mapped through its reference's new pose, blended from where its first event happens over its
+first half, after an approach from the robot's start pose; closes on portable objects are bent onto
+the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace.  Episodes out of reach or through the table are dropped.
 
 An episode is what a policy sees and does every coarse step (``COARSE_DT``): the reference object's
 cloud and the robot state in its frame (``state_vector``), and the directional action to the next step
