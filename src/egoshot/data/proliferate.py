@@ -9,7 +9,8 @@ turned to face it as it faced the person, the others swung around it, moved and 
 world may turn them any way) -- scales them, and rebuilds the world trajectory phase by phase: each
 phase mapped through its reference's new pose, blended from where its first event happens over its
 first half, after an approach from the robot's start pose; closes on portable objects are bent onto
-the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace.  Episodes out of reach or through the table are dropped.
+the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace.  Episodes out of
+reach or through the table are dropped.
 
 An episode is what a policy sees and does every coarse step (``COARSE_DT``): the reference object's
 cloud and the robot state in its frame (``state_vector``), and the directional action to the next step
