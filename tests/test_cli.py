@@ -68,3 +68,13 @@ def test_hands_reports_missing_and_corrupt_images(tmp_path):
     for args, message in (([str(tmp_path / "none.jpg")], "no such image"), ([str(bad)], "not a readable image")):
         r = run("hands", *args)
         assert r.returncode == 2 and message in r.stderr.strip().splitlines()[-1]
+
+
+def test_run_refuses_a_file_and_a_folder_that_is_not_a_run(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("the user's")
+    for out, message in (("file", "is a file"), ("mine", "holds no egoshot run")):
+        assert main(["run", "--task", "scale-grape", "--out", str(tmp_path / out)]) == 2
+        assert message in capsys.readouterr().err
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "the user's"

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from egoshot.errors import UserError
 from egoshot.io import atomic_path
 
 EVAL_SEED = 50_000
@@ -62,6 +63,11 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     from egoshot.sim.egocentric import SynthConfig, synthesize
 
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out} is a file, not a run folder: choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not (out / "recording").is_dir() and not force:
+        raise UserError(f"{out} is not empty and holds no egoshot run to resume: choose another --out, or "
+                        "--force to replace it")
     if out.exists() and force:
         import shutil
 
