@@ -150,6 +150,12 @@ def twist_between(T0: np.ndarray, T1: np.ndarray, dt: float) -> tuple[np.ndarray
     return v, w
 
 
+def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
+    """``x`` scaled down to norm ``limit`` if it is longer (a speed cap that keeps the direction)."""
+    n = np.linalg.norm(x)
+    return x * (limit / n) if n > limit else x
+
+
 def rotation_angle(R: np.ndarray) -> float:
     """Angle (radians) of a rotation matrix, robust to round-off."""
     return float(np.linalg.norm(matrix_to_axis_angle(R)))

@@ -51,12 +51,7 @@ class ArmGuard:
             return np.array([0.0] * 6 + [float(gripper)])
         self.stopped = ""
         goal = np.clip(self.target[:3, 3], lim.workspace[0], lim.workspace[1])
-        v = _clip(lim.gain * (goal - T_ee[:3, 3]), lim.max_speed)
-        w = _clip(lim.rotation_gain * geo.matrix_to_axis_angle(self.target[:3, :3] @ T_ee[:3, :3].T),
+        v = geo.clip_norm(lim.gain * (goal - T_ee[:3, 3]), lim.max_speed)
+        w = geo.clip_norm(lim.rotation_gain * geo.matrix_to_axis_angle(self.target[:3, :3] @ T_ee[:3, :3].T),
                   lim.max_angular_speed)
         return np.concatenate([v, w, [float(gripper)]])
-
-
-def _clip(x: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(x)
-    return x * (limit / n) if n > limit else x

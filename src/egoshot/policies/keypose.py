@@ -46,8 +46,8 @@ class KeyposePolicy:
         out = np.zeros((self.config.horizon, 7), np.float32)
         for k in range(self.config.horizon):
             goal = self._goal(T, phase)
-            v = _clip(GAIN * (goal[:3, 3] - T[:3, 3]), SPEED)
-            w = _clip(GAIN * geo.matrix_to_axis_angle(goal[:3, :3] @ T[:3, :3].T), ANGULAR_SPEED)
+            v = geo.clip_norm(GAIN * (goal[:3, 3] - T[:3, 3]), SPEED)
+            w = geo.clip_norm(GAIN * geo.matrix_to_axis_angle(goal[:3, :3] @ T[:3, :3].T), ANGULAR_SPEED)
             out[k, :6] = np.concatenate([v, w])
             out[k, 6] = float(not closed) if phase < self.n_events else float(closed)  # ask for the event
             T = geo.integrate_twist(T, v, w, self.dt)
@@ -59,8 +59,3 @@ def _lift(dz: float) -> np.ndarray:
     out = np.zeros((4, 4))
     out[2, 3] = dz
     return out
-
-
-def _clip(x: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(x)
-    return x * (limit / n) if n > limit else x

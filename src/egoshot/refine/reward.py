@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from egoshot import geometry as geo
+
 SPHERE = 0.05  # m: the fine action's reach around the coarse action
 STILL = 1e-4  # m: a motion shorter than this has no direction
 
@@ -52,6 +54,4 @@ def fine_reward(p: np.ndarray, p_target: np.ndarray, step: np.ndarray, coarse: n
 def into_sphere(action: np.ndarray, radius: float = SPHERE) -> np.ndarray:
     """A policy's raw action in [-1, 1]^3 as an offset inside the ball of ``radius``: scaled by the
     radius, then pulled back onto the sphere where it pokes out (the cube's corners)."""
-    offset = radius * np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-    n = np.linalg.norm(offset)
-    return offset * (radius / n) if n > radius else offset
+    return geo.clip_norm(radius * np.clip(np.asarray(action, dtype=float), -1.0, 1.0), radius)

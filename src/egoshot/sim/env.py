@@ -200,8 +200,8 @@ class TaskEnv(gym.Env):
             raise InvalidActionError(f"action must have shape (7,) [vx vy vz wx wy wz gripper], got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise InvalidActionError(f"action contains NaN or inf: {a.tolist()}")
-        v = _clip_norm(a[:3], MAX_LINEAR_SPEED)
-        w = _clip_norm(a[3:6], MAX_ANGULAR_SPEED)
+        v = geo.clip_norm(a[:3], MAX_LINEAR_SPEED)
+        w = geo.clip_norm(a[3:6], MAX_ANGULAR_SPEED)
         self.controller.command(self.data, v, w, float(np.clip(a[6], 0.0, 1.0)), CONTROL_DT)
         if self.physics_hook is None:
             mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
@@ -383,8 +383,3 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     x = (u - K[0, 2]) / K[0, 0] * depth
     y = (v - K[1, 2]) / K[1, 1] * depth
     return np.stack([x, y, depth], axis=-1)
-
-
-def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(x)
-    return x * (limit / n) if n > limit else x

@@ -58,14 +58,10 @@ class WaypointExpert:
         if (reached and self.held > wp.hold) or self.steps_here > wp.timeout:
             self.index += 1
             self.steps_here, self.held = 0, 0
-        v = _clip(self.gain * dp, wp.speed)
-        w = _clip(self.rot_gain * dr, wp.angular_speed)
+        v = geo.clip_norm(self.gain * dp, wp.speed)
+        w = geo.clip_norm(self.rot_gain * dr, wp.angular_speed)
         return np.concatenate([v, w, [wp.gripper]])
 
-
-def _clip(x: np.ndarray, limit: float) -> np.ndarray:
-    n = np.linalg.norm(x)
-    return x * (limit / n) if n > limit else x
 
 
 def top_down(p, yaw: float = 0.0) -> np.ndarray:
