@@ -421,12 +421,13 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
                    T_world_ee=T_ee, T_world_obj=T_world, demo_start=n_app, scale=s)
 
 
-def proliferate(demo: Demo, config: ProliferationConfig = ProliferationConfig(), progress: bool = False
-                ) -> list[Episode]:
-    """``config.episodes`` valid episodes from one demo (drawing more where some are dropped)."""
+def proliferate(demo: Demo, config: ProliferationConfig = ProliferationConfig(), progress: bool = False,
+                phases: DemoPhases | None = None) -> list[Episode]:
+    """``config.episodes`` valid episodes from one demo (drawing more where some are dropped); ``phases``:
+    the demo's ``demo_phases`` at ``config``'s dt and dwell, if the caller has them already."""
     from tqdm import tqdm
 
-    phases = demo_phases(demo, config.dt, config.dwell)
+    phases = phases or demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(config.seed)
     episodes, tries = [], 0
     bar = tqdm(total=config.episodes, desc="proliferate", unit="ep", disable=not progress, leave=False)

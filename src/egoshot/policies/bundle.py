@@ -116,7 +116,7 @@ def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", 
     prolif = proliferation or ProliferationConfig(seed=seed)
     train_config = replace(train_config or PRESETS[preset], seed=seed)
     phases = demo_phases(demo, prolif.dt, prolif.dwell)
-    episodes = proliferate(demo, prolif, progress=progress)
+    episodes = proliferate(demo, prolif, progress=progress, phases=phases)
     if out.exists() and not resume:
         if not out.is_dir():
             raise UserError(f"{out} is a file, not a bundle folder: choose another --out")
