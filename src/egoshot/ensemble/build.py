@@ -67,12 +67,13 @@ def build_ensemble(bundle, bundle_path: str | Path, cache: Path | None = None,
 def load_ensemble(bundle, bundle_path: str | Path) -> Ensemble:
     folder = Path(bundle_path) / FOLDER
     if not (folder / "ensemble.json").is_file():
-        raise UserError(f"{bundle_path} has no ensemble: build it with `egoshot train --ensemble` (or run)")
+        raise UserError(f"{bundle_path} has no ensemble: `egoshot run` builds one into its bundle")
     try:
         doc = json.loads((folder / "ensemble.json").read_text())
         policies = [bundle.policy if n == EGOCENTRIC else DiffusionPolicy.load(folder / "members" / n)
                     for n in doc["members"]]
         prototypes = torch.tensor(doc["prototypes"])
     except (ValueError, KeyError, OSError) as e:
-        raise UserError(f"{folder} is a corrupt ensemble ({e}): build it again") from None
+        raise UserError(f"{folder} is a corrupt ensemble ({e}): delete it, and `egoshot run` on that run "
+                        "folder builds it again") from None
     return Ensemble(policies, prototypes, MorphologyEncoder.load(folder / "morphology"), names=doc["members"])
