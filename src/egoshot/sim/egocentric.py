@@ -30,6 +30,7 @@ HAND_IN_VIEW_MIN_JOINTS = 15
 HAND_SEEN_MIN_JOINTS = 5
 GRASP_SHIFT = 0.006  # m: per-take shift of the expert's fixed grasp and place points
 WANDER_SPEED = 0.06  # m/s: amplitude of the off-path wander in transit
+FAR_GAP = 0.15  # m: true hand-object gaps are computed up to this
 OCCLUSION_TOLERANCE = 0.015  # m: a keypoint is unoccluded when the surface at its pixel is this close
 
 
@@ -145,6 +146,39 @@ class _FrameSampler:
                                           "object": body})
                 self.held = now
             self.subtask_frames += [frame] * (env.progress - len(self.subtask_frames))
+
+
+class _ContactGaps:
+    """The true gap (m) between the hand's pinch and each object: the larger of the thumb's and the
+    index finger's distal phalanx surface distance to the object's surface, per frame -- the quantity
+    extraction's 5 mm keyframe rule measures from depth.  An object is a task object not mounted on
+    another, with all that is mounted on it (a cabinet with its drawer, a case with its lid): what
+    extraction sees as one cluster.  Capped at FAR_GAP."""
+
+    def __init__(self, env: TaskEnv):
+        m = self.model = env.model
+        task_bodies = {m.body(name).id: name for name in env.task.objects}
+
+        def owner(body: int) -> str | None:
+            top = None
+            while body > 0:
+                top = task_bodies.get(body, top)
+                body = m.body_parentid[body]
+            return top
+
+        self.fingers = [TaskEnv._subtree_geoms(m, m.body(b).id) for b in ("hand_thumb_dp", "hand_index_dp")]
+        self.objects: dict[str, list[int]] = {}
+        for g in range(m.ngeom):
+            name = owner(m.geom_bodyid[g])
+            if name is not None:
+                self.objects.setdefault(name, []).append(g)
+
+    def __call__(self, d: mujoco.MjData) -> dict[str, float]:
+        out = {}
+        for name, geoms in self.objects.items():
+            out[name] = max(min(mujoco.mj_geomDistance(self.model, d, int(f), g, FAR_GAP, None)
+                                for f in finger for g in geoms) for finger in self.fingers)
+        return out
 
 
 def _transit_gate(env: TaskEnv, expert) -> float:
@@ -279,6 +313,8 @@ def _render_take(env: TaskEnv, take: Take, cfg: SynthConfig, camera: CameraInfo,
     forearm = np.empty((n, 3))
     root = m.body("hand_root").id
     objects = {name: np.empty((n, 4, 4)) for name in env.task.objects}
+    contact = _ContactGaps(env)
+    gaps = {name: np.empty(n) for name in contact.objects}
     for i in range(n):
         set_state(i)
         joints[i] = d.site_xpos[kp_sites]
@@ -286,6 +322,8 @@ def _render_take(env: TaskEnv, take: Take, cfg: SynthConfig, camera: CameraInfo,
         forearm[i] = -d.xmat[root].reshape(3, 3)[:, 1]  # the forearm trails the hand's -y axis
         for name in objects:
             objects[name][i] = env.body_T(name)
+        for name, gap in contact(d).items():
+            gaps[name][i] = gap
     scene_centre = np.mean([T[0, :3, 3] for T in objects.values()], axis=0)
 
     # Draw camera paths until the hand is in view in a share of frames well inside VISIBLE_SHARE
@@ -324,6 +362,7 @@ def _render_take(env: TaskEnv, take: Take, cfg: SynthConfig, camera: CameraInfo,
     np.save(truth / "hand_visibility.npy", visibility)
     np.save(truth / "timestamps.npy", take.times)
     np.savez(truth / "object_poses.npz", **objects)
+    np.savez(truth / "contact_gaps.npz", **gaps)
     span_m, span_rad = path_span(T_wc)
     summary = {
         "task": cfg.task, "seed": cfg.seed, "variant": take.variant, "hand": cfg.hand,
