@@ -42,10 +42,11 @@ def lift_keypoints(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, radius: int
 
 DEPTH_SIGMA = 0.01  # m: how far a keypoint's patch depth may be from the true joint when it is seen
 ROTATION_PRIOR = 0.3  # rad: the shape's axes are the camera's up to about this much
+MOTION_SIGMA = 0.05  # m: how far a hand (in a moving camera) plausibly moves from one frame to the next
 
 
 def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np.ndarray,
-              confidence: np.ndarray | None = None) -> np.ndarray | None:
+              confidence: np.ndarray | None = None, previous: np.ndarray | None = None) -> np.ndarray | None:
     """Camera-frame 3D keypoints (21, 3) of one detected hand, or None if its depth cannot be found.
 
     Depth at one keypoint's pixel is unreliable: fingers are thin, a joint is often hidden behind the
@@ -53,6 +54,9 @@ def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np
     detector's metric hand ``shape`` (21 keypoints about the hand's centre, camera axes), the hand is
     placed as a rigid body: its translation and a small rotation are fitted to the 2D keypoints and,
     with a robust (Cauchy) loss that ignores the hidden and the missed ones, to the keypoints' depths.
+    Seen from behind, a forearm can cover most of the hand, and then most depths say "30 cm nearer":
+    the hand's place a frame ago (``previous``, keypoints, camera frame) breaks that tie -- the fit
+    also starts from there and pays for moving far from it.
     Without a shape, each keypoint is lifted on its own.
     """
     from scipy.optimize import least_squares
@@ -66,14 +70,17 @@ def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np
         return None
     conf = np.ones(len(uv)) if confidence is None else np.clip(confidence, 0.05, 1.0)
     sigma_px = max(2.0, 0.134 * float(np.linalg.norm(uv[9] - uv[0])))  # a detector's typical pixel error
-    t0 = np.median(pts[seen] - shape[seen], axis=0)
+    was = None if previous is None else previous.mean(axis=0) - shape.mean(axis=0)
 
     def residuals(x):
         X = Rotation.from_rotvec(x[:3]).apply(shape) + x[3:]
         z = np.maximum(X[:, 2], 1e-3)
         proj = np.stack([X[:, 0] / z * K[0, 0] + K[0, 2], X[:, 1] / z * K[1, 1] + K[1, 2]], axis=1)
         reproj = ((proj - uv) / sigma_px * np.sqrt(conf)[:, None]).ravel()
-        return np.concatenate([reproj, (X[seen, 2] - pts[seen, 2]) / DEPTH_SIGMA, x[:3] / ROTATION_PRIOR])
+        moved = [] if was is None else (x[3:] - was) / MOTION_SIGMA
+        return np.concatenate([reproj, (X[seen, 2] - pts[seen, 2]) / DEPTH_SIGMA, x[:3] / ROTATION_PRIOR, moved])
 
-    sol = least_squares(residuals, np.concatenate([np.zeros(3), t0]), loss="cauchy", f_scale=1.0)
-    return Rotation.from_rotvec(sol.x[:3]).apply(shape) + sol.x[3:]
+    starts = [np.median(pts[seen] - shape[seen], axis=0)] + ([] if was is None else [was])
+    fits = [least_squares(residuals, np.concatenate([np.zeros(3), t0]), loss="cauchy", f_scale=1.0) for t0 in starts]
+    best = min(fits, key=lambda sol: sol.cost)
+    return Rotation.from_rotvec(best.x[:3]).apply(shape) + best.x[3:]
