@@ -14,6 +14,8 @@ MIN_STRUCTURE = 250  # scene odometry: fewer points off table-parallel planes th
 PORTABLE_SIZE = 0.18  # m: wider objects (cabinets, boxes, scales) are never carried by the hand
 MAX_STEP = (0.02, np.radians(5))  # ICP may correct a prediction by at most this much per frame
 RELEASE_STEP = (0.10, np.radians(30))  # ...and a just-released object's, carried on the hand's noisy pose
+RELOCALISE_VOXEL = 0.02  # m: point spacing for relocalising a lost camera by features
+CAMERA_STEP = (0.03, np.radians(10))  # a camera held or worn by a person moves at most this much per frame
 
 
 def settle(T_obj: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
@@ -127,8 +129,10 @@ class SceneOdometry:
         self.T_cam_key = np.eye(4)  # the current camera from the keyframe's
         self.T_key_ref = np.eye(4)
         self._velocity = np.eye(4)
-        self.lost = False
+        self.lost = 0  # frames in a row without a pose
         self._set_keyframe(scene)
+        self._anchor = self._key  # the first frame's scene: the world, without drift
+        self._anchor_features = None  # its FPFH features, for relocalising (computed when first needed)
 
     def _cloud(self, points: np.ndarray):
         import open3d as o3d
@@ -146,11 +150,23 @@ class SceneOdometry:
     def T_cam_ref(self) -> np.ndarray:
         return self.T_cam_key @ self.T_key_ref
 
-    def update(self, scene: np.ndarray) -> np.ndarray | None:
-        """T_cam_ref of the new frame from its scene points (camera frame, hand removed), or None if lost."""
+    def _register(self, key, target, T):
         import open3d as o3d
 
         reg = o3d.pipelines.registration
+        crit = reg.ICPConvergenceCriteria(max_iteration=30)
+        for dist in (0.04, 0.015):
+            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
+            result = reg.registration_icp(key, target, dist, T, est, crit)
+            T = result.transformation
+        return np.array(T), float(result.fitness)
+
+    def update(self, scene: np.ndarray) -> np.ndarray | None:
+        """T_cam_ref of the new frame from its scene points (camera frame, hand removed), or None if lost.
+
+        When the keyframe fits badly (it is leaving the view, or this frame was lost), the first
+        frame's scene is tried before a new keyframe is started: the camera mostly looks back at the
+        same work, and a pose against the first frame has no drift."""
         T = self.T_cam_key if self.lost else self._velocity @ self.T_cam_key
         if len(scene) < 100:
             return self._lose()
@@ -158,19 +174,64 @@ class SceneOdometry:
         up = (T @ np.linalg.inv(self.T_key_ref))[:3, :3] @ self.up_ref
         if np.sum(np.abs(np.asarray(target.normals) @ up) < 0.9) < MIN_STRUCTURE:
             return self._lose()
-        crit = reg.ICPConvergenceCriteria(max_iteration=30)
-        for dist in (0.04, 0.015):
-            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
-            result = reg.registration_icp(self._key, target, dist, T, est, crit)
-            T = result.transformation
-        if result.fitness < LOST_FITNESS:
-            return self._lose()
-        self._velocity = np.eye(4) if self.lost else np.array(T) @ np.linalg.inv(self.T_cam_key)
-        self.T_cam_key, self.lost = np.array(T), False
-        if result.fitness < self.min_fitness:  # the keyframe is leaving the view: start a new one
+        T, fitness = self._register(self._key, target, T)
+        good = fitness >= LOST_FITNESS and self._plausible(T)
+        if not good or fitness < self.min_fitness:
+            guess = (T if good else self.T_cam_key) @ self.T_key_ref  # the camera from the first frame's
+            T_anchor, fit_anchor = self._register(self._anchor, target, guess)
+            if fit_anchor >= self.min_fitness and self._plausible(T_anchor @ np.linalg.inv(self.T_key_ref)):
+                self._velocity = np.eye(4) if self.lost else T_anchor @ np.linalg.inv(self.T_cam_ref)
+                self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
+                return self.T_cam_ref
+        if not good:
+            T_anchor = self._relocalise(scene)
+            if T_anchor is None:
+                return self._lose()
+            self._velocity = np.eye(4)
+            self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
+            return self.T_cam_ref
+        self._velocity = np.eye(4) if self.lost else T @ np.linalg.inv(self.T_cam_key)
+        self.T_cam_key, self.lost = T, 0
+        if fitness < self.min_fitness:  # the keyframe is leaving the view: start a new one
             self._set_keyframe(scene)
         return self.T_cam_ref
 
+    def _features(self, points: np.ndarray):
+        import open3d as o3d
+
+        cloud = to_cloud(points).voxel_down_sample(RELOCALISE_VOXEL)
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * RELOCALISE_VOXEL, max_nn=30))
+        fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+            cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * RELOCALISE_VOXEL, max_nn=100))
+        return cloud, fpfh
+
+    def _relocalise(self, scene: np.ndarray) -> np.ndarray | None:
+        """T_cam_ref found without a guess (a lost camera may have turned far): FPFH features matched
+        by RANSAC against the first frame's scene, refined by ICP; None unless it fits well and the
+        camera can have got there since its last pose."""
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        if self._anchor_features is None:
+            self._anchor_features = self._features(np.asarray(self._anchor.points))
+        (src, src_f), (dst, dst_f) = self._anchor_features, self._features(scene)
+        d = 1.5 * RELOCALISE_VOXEL
+        o3d.utility.random.seed(0)  # the same recording, the same poses
+        result = reg.registration_ransac_based_on_feature_matching(
+            src, dst, src_f, dst_f, True, d, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
+            reg.RANSACConvergenceCriteria(20000, 0.999))
+        T, fitness = self._register(self._anchor, self._cloud(scene), result.transformation)
+        return T if fitness >= self.min_fitness and self._plausible(T @ np.linalg.inv(self.T_key_ref)) else None
+
+    def _plausible(self, T: np.ndarray) -> bool:
+        """A fit (camera from the keyframe's) that moves the camera farther than a person can in the
+        frames since the last good one has slid along the table or locked onto the wrong structure."""
+        step = np.asarray(T) @ np.linalg.inv(self.T_cam_key)
+        frames = self.lost + 1
+        return (np.linalg.norm(step[:3, 3]) < CAMERA_STEP[0] * frames
+                and geo.rotation_angle(step[:3, :3]) < CAMERA_STEP[1] * frames)
+
     def _lose(self) -> None:
-        self.lost = True
+        self.lost += 1
         return None
