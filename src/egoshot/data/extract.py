@@ -52,6 +52,7 @@ ON_MODEL = 0.003  # m: a scene point this close to an object's model is the obje
 HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or bones are the hand
 FOREARM = (0.30, 0.05)  # m: length and radius of the forearm behind the wrist, removed like the hand
 MOVING_PART = 0.15  # m: while the fingers hold a fixed object, the scene this near them may move with them
+SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no longer there
 GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
 BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
@@ -92,6 +93,20 @@ def hand_points(points: np.ndarray, kp: np.ndarray | None) -> tuple[np.ndarray, 
     back /= max(np.linalg.norm(back), 1e-9)
     arm = _segment_distance(points, kp[0], kp[0] + FOREARM[0] * back)[:, 0] < FOREARM[1]
     return points[hand], points[~hand & ~arm]
+
+
+def still_there(model_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The model points (camera frame) the camera does not see through: where the depth lies well
+    behind a point, that part has moved away (an opened lid, a pulled drawer front), and fingers near
+    where it was touch nothing.  Points hidden in front, or out of view, are kept."""
+    h, w = depth.shape
+    z = np.maximum(model_cam[:, 2], 1e-3)
+    u = np.round(model_cam[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
+    v = np.round(model_cam[:, 1] / z * K[1, 1] + K[1, 2]).astype(int)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (model_cam[:, 2] > 0)
+    seen = np.zeros(len(model_cam))
+    seen[inside] = depth[v[inside], u[inside]]
+    return model_cam[~(seen > z + SEE_THROUGH)]
 
 
 def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.ndarray, T_cam_obj: np.ndarray
@@ -167,7 +182,8 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
         depth = rec.depth(i)
         if hands:
             detections[i] = hands[0]
-            kp = lift_hand(hands[0].keypoints, hands[0].shape, depth, K, hands[0].confidence)
+            previous = kp_cam[i - 1] if i and np.isfinite(kp_cam[i - 1, 0, 0]) else None
+            kp = lift_hand(hands[0].keypoints, hands[0].shape, depth, K, hands[0].confidence, previous)
             if kp is not None:
                 kp_cam[i] = kp
         kp = kp_cam[i] if np.isfinite(kp_cam[i, 0, 0]) else None
@@ -235,6 +251,7 @@ class _Tracking:
         self.held: list[np.ndarray | None] = [None] * len(trackers)  # T_gripper_obj while held
         self.released = [False] * len(trackers)  # put down, not yet re-measured
         self.apart = [0] * len(trackers)  # frames in a row the fingertips are seen away from each object
+        self.grasp_width: list[list[float]] = [[] for _ in trackers]  # pinch widths since each was gripped
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
 
@@ -263,29 +280,45 @@ class _Tracking:
                     self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ tr.T
                     self.released[k] = False
             tr.hold(T_cam_ref @ self.T_ref_obj[k])
-            model = tr.points_cam()
+        models = []
+        for k, tr in enumerate(self.trackers):
+            model = still_there(tr.points_cam(), depth, K)
             if self.part[k] is not None and T_grip is not None:  # the gripped part has moved with the hand
                 model = np.concatenate([model, geo.transform_points(T_grip, self.part[k])])
-            dist[k, i] = hand_object_distance(near_hand, kp, model, tr.T)
+            models.append(model)
+        for k, tr in enumerate(self.trackers):
+            fingers = hand
+            for j, other in enumerate(models):  # what the fingers hold (or just put down) is not the hand
+                if j != k and len(other) and len(fingers):
+                    fingers = fingers[cKDTree(other).query(fingers, distance_upper_bound=ON_MODEL)[0] > ON_MODEL]
+            dist[k, i] = hand_object_distance(fingers, kp, models[k], tr.T)
         if T_grip is None:
             return True  # holding is judged only where the hand is seen
         # An online guess of what the fingers hold, for the prediction only (the events come later).
         nearest = int(np.argmin(dist[:, i]))
+        width = float(np.linalg.norm(kp[THUMB_TIP] - kp[INDEX_TIP]))
+        ev = config.events
         for k, tr in enumerate(self.trackers):
-            if np.isfinite(dist[k, i]):  # let go: as many frames apart as the events need (hysteresis)
-                self.apart[k] = self.apart[k] + 1 if dist[k, i] > config.events.open_above else 0
-            grips = k == nearest and dist[k, i] < config.hold_distance
+            grasp = self.grasp_width[k]
+            widening = (width - np.median(grasp)) / 2 if len(grasp) >= ev.open_frames else 0.0
+            if (self.held[k] is not None or self.part[k] is not None) and len(grasp) < ev.open_frames:
+                grasp.append(width)
+            if np.isfinite(dist[k, i]) or widening > ev.release_gap:  # let go, as the events judge it
+                self.apart[k] = self.apart[k] + 1 if dist[k, i] > ev.open_above or widening > ev.release_gap else 0
+            grips = k == nearest and dist[k, i] < config.hold_distance and not any(
+                self.held[j] is not None or self.part[j] is not None for j in range(len(self.trackers)) if j != k)
             if grips and tr.portable and self.held[k] is None:
                 self.held[k] = np.linalg.inv(T_grip) @ tr.T
             elif grips and not tr.portable and self.part[k] is None:
                 model = tr.points_cam()
                 patch = model[np.linalg.norm(model - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) < GRIPPED_PART]
                 self.part[k] = geo.transform_points(np.linalg.inv(T_grip), patch)
-            elif self.apart[k] >= config.events.open_frames:
+            elif self.apart[k] >= ev.open_frames:
                 if self.held[k] is not None:
                     self.T_ref_obj[k] = settle(self.T_ref_obj[k], self.plane, tr.points.mean(axis=0))
                     self.released[k] = True
                 self.held[k] = self.part[k] = None
+                self.grasp_width[k] = []
         return True
 
 
@@ -310,7 +343,9 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     width = np.linalg.norm(kp_cam[frames, THUMB_TIP] - kp_cam[frames, INDEX_TIP], axis=1)
     dist = dist_all[:, frames]
     distance = np.minimum(dist.min(axis=0), FAR)
-    events = gripper_events(dist, frames, config.events)
+    opening = np.concatenate([smooth(hampel(width[r, None]), config.smoothing_window)[:, 0] for r in runs(frames)])
+    pinch = np.stack([(np.linalg.inv(T_cam_objs[k, frames]) @ grip_cam)[:, :3, 3] for k in range(len(trackers))])
+    events = gripper_events(dist, frames, config.events, opening, pinch)
     if not any(e["event"] == "close" for e in events) and not config.allow_no_events:
         raise UserError(f"{rec.path}: the hand never comes within {1000 * config.events.close_below:.0f} mm of an "
                         f"object ({len(trackers)} tracked; closest {1000 * distance.min():.0f} mm): no grasp to learn")

@@ -24,6 +24,9 @@ class EventConfig:
     open_above: float = 0.025  # m: hysteresis band above it (the gap's noise while pinching)
     close_frames: int = 1  # samples under close_below that close the gripper
     open_frames: int = 3  # samples over open_above that open it
+    release_gap: float = 0.008  # m: fingertips this far off the surface they held have let go
+    arrived: float = 0.01  # m: a pinch this close to where the gripper closed had got there
+    min_hold_frames: int = 5  # a shorter hold is the hand brushing past, not a grasp
 
 
 @dataclass
@@ -36,28 +39,57 @@ class SegmentConfig:
     model: str = "l2"
 
 
-def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfig = EventConfig()) -> list[dict]:
+def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfig = EventConfig(),
+                   width: np.ndarray | None = None, pinch: np.ndarray | None = None) -> list[dict]:
     """[{"frame", "event": "close" | "open", "object": k}] from the hand's distance to each object,
     ``distances`` (K objects, M samples): the gripper closes on the first object that comes close
-    and opens when that same object is left."""
-    events, holding, run_start, run_len = [], None, 0, 0
+    and opens when that same object is left.
+
+    A held object moves with the hand, so its measured distance says little about letting go; the
+    fingers' opening does: with the pinch ``width`` (M,), each fingertip is (w - w_grasp) / 2 off
+    the surface it held, w_grasp the median width over the first ``open_frames`` samples held.
+    The gripper opens where the distance stays over ``open_above``, or that fingertip gap over
+    ``release_gap``, for ``open_frames`` samples, at the first of them.  Fingers closing on an object
+    are often hidden (behind it, or behind the hand): given the ``pinch`` point in each object's frame
+    (K, M, 3), a close is dated back over the samples before it where the fingertips were unseen or
+    near (under ``open_above``) and the pinch already within ``arrived`` of where it closed: the hand
+    had got there.  A hold shorter than
+    ``min_hold_frames`` samples was the hand brushing past: no events.  After letting go, the hand
+    grasps again only once it has been over ``open_above`` from every object (the opening fingers
+    stay near what they put down, and what it stands on).
+    """
+    events, holding, run_start, run_len, held_from, let_go = [], None, 0, 0, 0, 0
+    armed = True  # after letting go, the next grasp comes only once the hand has left
     for i in range(distances.shape[1]):
-        if holding is not None and not np.isfinite(distances[holding, i]):
-            continue  # the fingertips are not seen: no evidence either way
+        armed |= bool(np.all(distances[:, i] > config.open_above))
         if holding is None:
             k = int(np.argmin(distances[:, i]))
-            switch = distances[k, i] < config.close_below
+            switch = armed and distances[k, i] < config.close_below
         else:
             k = holding
-            switch = distances[k, i] > config.open_above
+            widening = 0.0
+            if width is not None and i >= held_from + config.open_frames:
+                widening = (width[i] - np.median(width[held_from:held_from + config.open_frames])) / 2
+            if not np.isfinite(distances[k, i]) and widening <= config.release_gap:
+                continue  # the fingertips are not seen and the fingers have not opened: no evidence
+            switch = distances[k, i] > config.open_above or widening > config.release_gap
         if switch:
             if run_len == 0:
                 run_start = i
             run_len += 1
             if run_len >= (config.close_frames if holding is None else config.open_frames):
-                holding = k if holding is None else None
-                events.append({"frame": int(frames[run_start]), "event": "open" if holding is None else "close",
-                               "object": k})
+                if holding is None:
+                    while (pinch is not None and run_start > let_go and not distances[k, run_start - 1] > config.open_above
+                           and np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i]) < config.arrived):
+                        run_start -= 1
+                    holding, held_from = k, run_start
+                    events.append({"frame": int(frames[run_start]), "event": "close", "object": k})
+                elif run_start - held_from < config.min_hold_frames:
+                    holding = None
+                    events.pop()
+                else:
+                    holding, armed, let_go = None, False, i
+                    events.append({"frame": int(frames[run_start]), "event": "open", "object": k})
                 run_len = 0
         else:
             run_len = 0
