@@ -53,6 +53,9 @@ HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or 
 FOREARM = (0.30, 0.05)  # m: length and radius of the forearm behind the wrist, removed like the hand
 MOVING_PART = 0.15  # m: while the fingers hold a fixed object, the scene this near them may move with them
 SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no longer there
+REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fingers on it, maybe hidden)
+TAKEN_SHARE, TAKEN_WITHIN = 0.6, 30  # an object this much seen through within 30 frames of a reach is taken
+STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
 GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
 BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
@@ -95,10 +98,10 @@ def hand_points(points: np.ndarray, kp: np.ndarray | None) -> tuple[np.ndarray, 
     return points[hand], points[~hand & ~arm]
 
 
-def still_there(model_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """The model points (camera frame) the camera does not see through: where the depth lies well
-    behind a point, that part has moved away (an opened lid, a pulled drawer front), and fingers near
-    where it was touch nothing.  Points hidden in front, or out of view, are kept."""
+def seen_through(model_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(gone, in_view) per model point (camera frame): gone where the depth lies well behind it -- that
+    part has moved away (an opened lid, a pulled drawer front, an object picked up) and fingers near
+    where it was touch nothing.  Points hidden behind something in front, or out of view, are not gone."""
     h, w = depth.shape
     z = np.maximum(model_cam[:, 2], 1e-3)
     u = np.round(model_cam[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
@@ -106,7 +109,7 @@ def still_there(model_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.n
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (model_cam[:, 2] > 0)
     seen = np.zeros(len(model_cam))
     seen[inside] = depth[v[inside], u[inside]]
-    return model_cam[~(seen > z + SEE_THROUGH)]
+    return seen > z + SEE_THROUGH, inside & (seen > 0)
 
 
 def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.ndarray, T_cam_obj: np.ndarray
@@ -115,7 +118,8 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.
     finger's tips -- the larger of the two, since a pinch needs both -- robust to stray points.
 
     Hand points that lie on the model (within a voxel) are the object itself, seen between the
-    fingers; those at the table (the object frame's z = 0) are the table.
+    fingers; those at the table (the object frame's z = 0) are the table.  A fingertip with no
+    point off the model is hidden (inf: no evidence).
     """
     if kp is None or len(hand) == 0:
         return np.inf
@@ -129,7 +133,7 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.
             continue
         d = tree.query(tip)[0]
         d = np.sort(d[d > ON_MODEL]) - ON_MODEL  # the gap beyond the model's own thickness
-        gaps.append(float(d[min(2, len(d) - 1)]) if len(d) else 0.0)  # all of it on the object: touching
+        gaps.append(float(d[min(2, len(d) - 1)]) if len(d) else np.inf)  # all on the object: the tip is hidden
     return max(gaps)
 
 
@@ -252,6 +256,9 @@ class _Tracking:
         self.released = [False] * len(trackers)  # put down, not yet re-measured
         self.apart = [0] * len(trackers)  # frames in a row the fingertips are seen away from each object
         self.grasp_width: list[list[float]] = [[] for _ in trackers]  # pinch widths since each was gripped
+        self.reached: list[tuple[int, int, np.ndarray] | None] = [None] * len(trackers)
+        # (first frame, last frame, T_gripper_obj) of the last stay of the pinch at each portable
+        # object: if it is then taken away unseen, the hand took it; its fingers closed on arrival
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
 
@@ -282,10 +289,21 @@ class _Tracking:
             tr.hold(T_cam_ref @ self.T_ref_obj[k])
         models = []
         for k, tr in enumerate(self.trackers):
-            model = still_there(tr.points_cam(), depth, K)
+            model = tr.points_cam()
+            gone, in_view = seen_through(model, depth, K)
+            if self.held[k] is None and self.reached[k] is not None and i - self.reached[k][1] <= TAKEN_WITHIN:
+                if in_view.sum() >= 30 and gone.sum() > TAKEN_SHARE * in_view.sum():  # taken away, unseen
+                    arrived, _, self.held[k] = self.reached[k]
+                    dist[k, arrived] = 0.0  # the fingers were on it from there, hidden
+                    self.reached[k] = None
+            model = model[~gone]
             if self.part[k] is not None and T_grip is not None:  # the gripped part has moved with the hand
                 model = np.concatenate([model, geo.transform_points(T_grip, self.part[k])])
             models.append(model)
+            if T_grip is not None and tr.portable and self.held[k] is None and len(model) and (
+                    cKDTree(model).query(T_grip[:3, 3])[0] < REACH):
+                staying = self.reached[k] is not None and i - self.reached[k][1] <= STAY_GAP
+                self.reached[k] = (self.reached[k][0] if staying else i, i, np.linalg.inv(T_grip) @ tr.T)
         for k, tr in enumerate(self.trackers):
             fingers = hand
             for j, other in enumerate(models):  # what the fingers hold (or just put down) is not the hand

@@ -2,10 +2,11 @@
 
 Events: the core paper labels a keyframe where the hand-object distance falls under 5 mm.  A noisy
 distance crosses any threshold several times, so the status switches with hysteresis: it closes
-when the distance to an object falls under ``close_below`` (the gap is measured robustly, so one
-sample suffices), and opens only when the distance to that object has been over ``open_above`` (a
-wider band) for ``open_frames`` samples (where the fingertips are not seen at all, the distance is
-infinite and counts for nothing); the event is stamped at the first sample of that run.
+when the distance to an object stays under ``close_below`` for ``close_frames`` samples, and opens
+only when the hand has left that object for ``open_frames`` samples (its distance over
+``open_above``, a wider band, or the fingers opened off it; see ``gripper_events``).  Where the
+fingertips are not seen, the distance is infinite and counts for nothing.  Each event is stamped at
+the first sample of its run.
 
 Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), w(t), d(t)] and
 takes t_s = the last change point before each goal frame t_g (here: every gripper event).
@@ -22,7 +23,7 @@ import numpy as np
 class EventConfig:
     close_below: float = 0.005  # m, the core paper's threshold
     open_above: float = 0.025  # m: hysteresis band above it (the gap's noise while pinching)
-    close_frames: int = 1  # samples under close_below that close the gripper
+    close_frames: int = 2  # samples in a row under close_below that close the gripper (one may be a stray)
     open_frames: int = 3  # samples over open_above that open it
     release_gap: float = 0.008  # m: fingertips this far off the surface they held have let go
     arrived: float = 0.01  # m: a pinch this close to where the gripper closed had got there
@@ -79,7 +80,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
             run_len += 1
             if run_len >= (config.close_frames if holding is None else config.open_frames):
                 if holding is None:
-                    while (pinch is not None and run_start > let_go and not distances[k, run_start - 1] > config.open_above
+                    while (pinch is not None and run_start > let_go
+                           and not distances[k, run_start - 1] > config.open_above
                            and np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i]) < config.arrived):
                         run_start -= 1
                     holding, held_from = k, run_start

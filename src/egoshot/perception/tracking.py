@@ -15,6 +15,7 @@ PORTABLE_SIZE = 0.18  # m: wider objects (cabinets, boxes, scales) are never car
 MAX_STEP = (0.02, np.radians(5))  # ICP may correct a prediction by at most this much per frame
 RELEASE_STEP = (0.10, np.radians(30))  # ...and a just-released object's, carried on the hand's noisy pose
 RELOCALISE_VOXEL = 0.02  # m: point spacing for relocalising a lost camera by features
+RELOCALISE_EVERY = 3  # frames: a lost camera is relocalised on every 3rd (it costs ~10 frames' tracking)
 CAMERA_STEP = (0.03, np.radians(10))  # a camera held or worn by a person moves at most this much per frame
 
 
@@ -184,7 +185,7 @@ class SceneOdometry:
                 self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
                 return self.T_cam_ref
         if not good:
-            T_anchor = self._relocalise(scene)
+            T_anchor = self._relocalise(scene) if self.lost % RELOCALISE_EVERY == 0 else None
             if T_anchor is None:
                 return self._lose()
             self._velocity = np.eye(4)
