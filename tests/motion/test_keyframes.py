@@ -74,3 +74,52 @@ def test_interaction_segments_start_at_the_last_change_point_before_the_goal():
     segs = interaction_segments(events, np.array([30, 60, 100, 120]), first_frame=10)
     found = [(s["start"], s["goal"], s["event"]) for s in segs]
     assert found == [(10, 20, "close"), (30, 50, "open"), (100, 120, "close")]
+
+
+def _held(m=60, close_at=10):
+    """One object held from ``close_at``: it moves with the hand, so its distance stays small."""
+    d = np.full((1, m), 0.1)
+    d[0, close_at:] = 0.003
+    return d
+
+
+def test_a_held_object_is_let_go_where_the_fingers_open():
+    """The carried object's distance never grows; the pinch widening by 2 x 8 mm from the grasp opens."""
+    d, width = _held(), np.full(60, 0.05)
+    width[30:] = 0.07  # each fingertip 10 mm off the surface it held
+    events = gripper_events(d, np.arange(60), width=width)
+    assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (30, "open")]
+    assert [e["event"] for e in gripper_events(d, np.arange(60), width=np.full(60, 0.05))] == ["close"]
+
+
+def test_no_new_grasp_until_the_hand_has_left():
+    """Fingers opening next to what they put down do not grasp it again; after leaving, they may."""
+    d, width = _held(90), np.full(90, 0.05)
+    width[30:] = 0.07
+    d[0, 30:45] = 0.002  # still touching the put-down object while opening
+    d[0, 45:55] = 0.05  # the hand leaves
+    d[0, 55:65] = 0.07
+    d[0, 65:] = 0.002  # and comes back to grasp it again
+    width[65:] = 0.05
+    events = gripper_events(d, np.arange(90), width=width)
+    assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (30, "open"), (65, "close")]
+
+
+def test_a_hidden_close_is_dated_back_to_where_the_pinch_arrived():
+    """Fingertips hidden on arrival (infinite distance): the close goes back to the pinch's arrival."""
+    m = 40
+    d = np.full((1, m), 0.1)
+    d[0, 10:20] = np.inf  # hidden behind the hand
+    d[0, 20:] = 0.002
+    pinch = np.zeros((1, m, 3))
+    pinch[0, :14, 0] = np.linspace(0.2, 0.02, 14)  # approaching, then still from sample 14
+    events = gripper_events(d, np.arange(m), pinch=pinch)
+    assert events[0]["frame"] == 14 and events[0]["event"] == "close"
+    assert gripper_events(d, np.arange(m))[0]["frame"] == 20  # without the pinch: where it is seen
+
+
+def test_a_brush_past_is_no_grasp():
+    """Under 5 mm for a few samples, then gone: no close and no open."""
+    d = np.full((1, 40), 0.1)
+    d[0, 10:13] = 0.002
+    assert gripper_events(d, np.arange(40)) == []

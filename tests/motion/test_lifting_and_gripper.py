@@ -62,3 +62,32 @@ def test_gripper_pose_sits_on_the_fingertips_of_the_synthetic_hand():
     assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9) and np.linalg.det(T[:3, :3]) > 0
     # Its approach agrees with the hand's own ee frame (the pinch frame the demos are driven by).
     assert geo.rotation_distance(T[:3, :3], env.ee_T()[:3, :3]) < np.deg2rad(35)
+
+
+def _hand_behind_a_forearm(hidden: int):
+    """A flat synthetic hand 0.8 m away whose first ``hidden`` keypoints are covered by a forearm
+    0.3 m nearer (a hand seen from behind): (uv, shape, depth, K, true keypoints)."""
+    K = np.array([[433.0, 0, 319.5], [0, 433.0, 239.5], [0, 0, 1]])
+    angles = np.linspace(-1.2, 1.2, 21)
+    radii = np.tile([0.0, 0.03, 0.05, 0.07], 6)[:21]
+    shape = np.stack([radii * np.sin(angles), -radii * np.cos(angles), np.zeros(21)], axis=1)
+    shape -= shape.mean(axis=0)
+    truth = shape + [0.0, 0.0, 0.8]
+    uv = truth[:, :2] / truth[:, 2:] * 433.0 + [319.5, 239.5]
+    depth = np.full((480, 640), 1.2)
+    for j, (u, v) in enumerate(np.round(uv).astype(int)):
+        depth[v - 4:v + 5, u - 4:u + 5] = 0.5 if j < hidden else 0.792
+    return uv, shape, depth, K, truth
+
+
+def test_a_forearm_covering_most_of_the_hand_does_not_pull_it_forward():
+    """With 15 of 21 keypoints on a forearm 30 cm nearer, the hand a frame ago keeps the fit on the hand."""
+    from egoshot.perception.lifting import lift_hand
+
+    uv, shape, depth, K, truth = _hand_behind_a_forearm(hidden=15)
+    alone = lift_hand(uv, shape, depth, K)
+    assert abs(alone[:, 2].mean() - 0.8) > 0.1  # the depths alone say "forearm"
+    tracked = lift_hand(uv, shape, depth, K, previous=truth + [0.01, 0.0, 0.01])
+    assert np.linalg.norm(tracked.mean(axis=0) - truth.mean(axis=0)) < 0.02
+    uv, shape, depth, K, truth = _hand_behind_a_forearm(hidden=0)
+    assert np.linalg.norm(lift_hand(uv, shape, depth, K).mean(axis=0) - truth.mean(axis=0)) < 0.02

@@ -158,3 +158,27 @@ def test_real_tum_frame_table_and_objects():
     dice = np.array([-0.656, -0.106, 2.065])  # the yellow foam dice, pixel (150, 220)
     near = [c for c in clusters if np.linalg.norm(c.mean(axis=0) - dice) < 0.05]
     assert len(near) == 1 and 0.08 < np.ptp(near[0], axis=0).max() < 0.3
+
+
+def _workspace(rng):
+    """A table with a few boxes of different sizes: a static scene with structure in all directions."""
+    return np.concatenate([_table(rng, 0.008)] + [_box(rng, s, at, spacing=0.006) for s, at in (
+        ((0.12, 0.08, 0.10), (-0.15, 0.05)), ((0.06, 0.06, 0.15), (0.12, -0.08)), ((0.2, 0.05, 0.04), (0.05, 0.15)))])
+
+
+def test_a_lost_camera_is_relocalised_against_the_first_frame():
+    """After the view was lost for a while, a camera that turned 40 degrees and moved 25 cm (beyond
+    ICP's reach from its last pose) is found again, by features against the first frame's scene."""
+    from egoshot.perception.tracking import SceneOdometry
+
+    rng = np.random.default_rng(0)
+    scene = _workspace(rng)
+    odo = SceneOdometry(scene, TABLE.normal)
+    T_move = geo.make_T(Rotation.from_rotvec(np.radians(40) * N).as_matrix(), 0.25 * E1)  # camera from ref
+    moved = geo.transform_points(T_move, scene)
+    for _ in range(12):
+        assert odo.update(scene[:50]) is None  # the view is lost (too few points)
+    T = odo.update(moved)
+    assert T is not None
+    err = T @ np.linalg.inv(T_move)
+    assert np.linalg.norm(err[:3, 3]) < 0.01 and geo.rotation_angle(err[:3, :3]) < np.radians(1)

@@ -52,9 +52,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     The gripper opens where the distance stays over ``open_above``, or that fingertip gap over
     ``release_gap``, for ``open_frames`` samples, at the first of them.  Fingers closing on an object
     are often hidden (behind it, or behind the hand): given the ``pinch`` point in each object's frame
-    (K, M, 3), a close is dated back over the samples before it where the fingertips were unseen or
-    near (under ``open_above``) and the pinch already within ``arrived`` of where it closed: the hand
-    had got there.  A hold shorter than
+    (K, M, 3), a close is dated back over the samples before it where the fingertips were unseen and
+    the pinch already within ``arrived`` of where it closed: the hand had got there.  A hold shorter than
     ``min_hold_frames`` samples was the hand brushing past: no events.  After letting go, the hand
     grasps again only once it has been over ``open_above`` from every object (the opening fingers
     stay near what they put down, and what it stands on).
@@ -80,9 +79,10 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
             run_len += 1
             if run_len >= (config.close_frames if holding is None else config.open_frames):
                 if holding is None:
-                    while (pinch is not None and run_start > let_go
-                           and not distances[k, run_start - 1] > config.open_above
-                           and np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i]) < config.arrived):
+                    while pinch is not None and run_start > let_go:
+                        if (np.isfinite(distances[k, run_start - 1])  # seen, and not touching yet
+                                or np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i]) >= config.arrived):
+                            break
                         run_start -= 1
                     holding, held_from = k, run_start
                     events.append({"frame": int(frames[run_start]), "event": "close", "object": k})

@@ -167,10 +167,19 @@ class SceneOdometry:
 
         When the keyframe fits badly (it is leaving the view, or this frame was lost), the first
         frame's scene is tried before a new keyframe is started: the camera mostly looks back at the
-        same work, and a pose against the first frame has no drift."""
+        same work, and a pose against the first frame has no drift.  After a few frames lost, the last
+        pose is no guess at all (ICP from it locks onto the table plane in the wrong place, and fits
+        it well): only relocalising by features can find the camera again."""
         T = self.T_cam_key if self.lost else self._velocity @ self.T_cam_key
         if len(scene) < 100:
             return self._lose()
+        if self.lost >= RELOCALISE_EVERY:
+            T_anchor = self._relocalise(scene) if self.lost % RELOCALISE_EVERY == 0 else None
+            if T_anchor is None:
+                return self._lose()
+            self._velocity = np.eye(4)
+            self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
+            return self.T_cam_ref
         target = self._cloud(scene)
         up = (T @ np.linalg.inv(self.T_key_ref))[:3, :3] @ self.up_ref
         if np.sum(np.abs(np.asarray(target.normals) @ up) < 0.9) < MIN_STRUCTURE:
@@ -185,12 +194,7 @@ class SceneOdometry:
                 self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
                 return self.T_cam_ref
         if not good:
-            T_anchor = self._relocalise(scene) if self.lost % RELOCALISE_EVERY == 0 else None
-            if T_anchor is None:
-                return self._lose()
-            self._velocity = np.eye(4)
-            self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
-            return self.T_cam_ref
+            return self._lose()
         self._velocity = np.eye(4) if self.lost else T @ np.linalg.inv(self.T_cam_key)
         self.T_cam_key, self.lost = T, 0
         if fitness < self.min_fitness:  # the keyframe is leaving the view: start a new one
