@@ -293,8 +293,8 @@ class _Tracking:
             gone, in_view = seen_through(model, depth, K)
             if self.held[k] is None and self.reached[k] is not None and i - self.reached[k][1] <= TAKEN_WITHIN:
                 if in_view.sum() >= 30 and gone.sum() > TAKEN_SHARE * in_view.sum():  # taken away, unseen
-                    arrived, _, self.held[k] = self.reached[k]
-                    dist[k, arrived] = 0.0  # the fingers were on it from there, hidden
+                    arrived, left, self.held[k] = self.reached[k]
+                    dist[k, arrived:left + 1] = 0.0  # the fingers were on it while the pinch stayed, hidden
                     self.reached[k] = None
             model = model[~gone]
             if self.part[k] is not None and T_grip is not None:  # the gripped part has moved with the hand
