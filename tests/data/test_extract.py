@@ -8,7 +8,8 @@ import pytest
 
 from egoshot.cli import main
 from egoshot.data.demo import Demo
-from egoshot.evaluation.extraction import score_extraction
+from egoshot.data.extract import seen_through
+from egoshot.evaluation.extraction import score_extraction, true_events
 from egoshot.sim.egocentric import SynthConfig, synthesize
 
 
@@ -42,8 +43,7 @@ def test_demo_has_every_part_of_the_format(demo_path):
 
 def test_grasp_keyframe_and_object_relative_approach(demo_path, rec):
     demo = Demo.load(demo_path)
-    truth = json.loads((rec / "truth/events.json").read_text())
-    grasp = truth["grasp_events"][0]["frame"]
+    grasp = true_events(rec / "truth")[0]["frame"]  # the fingertips within 5 mm of the grape, exactly
     first = demo.events[0]
     assert first["event"] == "close" and abs(first["frame"] - grasp) <= 3
     scores = score_extraction(demo_path, rec)
@@ -127,3 +127,13 @@ def test_a_real_clip_without_a_hand_is_refused_clearly(tmp_path, capsys):
     assert main(["extract", str(rec), "--out", str(tmp_path / "demo")]) == 2
     assert "no hand found in any of its 50 frames (detector: mediapipe)" in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()
+
+
+def test_model_points_the_camera_sees_through_are_gone():
+    """Depth behind a model point: that part has moved away; depth in front: hidden, still there."""
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    depth = np.full((100, 100), 0.5)
+    depth[:, 50:] = 1.0  # the right half of the image sees 1 m away
+    model = np.array([[-0.05, 0.0, 0.8], [0.05, 0.0, 0.8], [5.0, 0.0, 0.8]])  # left, right, out of view
+    gone, in_view = seen_through(model, depth, K)
+    assert gone.tolist() == [False, True, False] and in_view.tolist() == [True, True, False]
