@@ -222,10 +222,11 @@ class SceneOdometry:
         (src, src_f), (dst, dst_f) = self._anchor_features, self._features(scene)
         d = 1.5 * RELOCALISE_VOXEL
         o3d.utility.random.seed(0)  # the same recording, the same poses
-        result = reg.registration_ransac_based_on_feature_matching(
-            src, dst, src_f, dst_f, True, d, reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
-            reg.RANSACConvergenceCriteria(20000, 0.999))
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # its warnings go to stdout
+            result = reg.registration_ransac_based_on_feature_matching(
+                src, dst, src_f, dst_f, True, d, reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
+                reg.RANSACConvergenceCriteria(20000, 0.999))
         T, fitness = self._register(self._anchor, self._cloud(scene), result.transformation)
         return T if fitness >= self.min_fitness and self._plausible(T @ np.linalg.inv(self.T_key_ref)) else None
 
