@@ -51,7 +51,7 @@ TABLE_CLEARANCE = 0.008  # m: points this low in an object's frame are the table
 ON_MODEL = 0.003  # m: a scene point this close to an object's model is the object
 HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or bones are the hand
 FOREARM = (0.30, 0.05)  # m: length and radius of the forearm behind the wrist, removed like the hand
-MOVING_PART = 0.15  # m: while the fingers hold something, the scene this near them may move with them
+MOVING_PART = 0.15  # m: while the fingers hold a fixed object, the scene this near them may move with them
 SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no longer there
 REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fingers on it, maybe hidden)
 TAKEN_SHARE, TAKEN_WITHIN = 0.6, 30  # an object this much seen through within 30 frames of a reach is taken
@@ -267,7 +267,7 @@ class _Tracking:
         scene = _scene(depth, K, config)
         hand, rest = hand_points(scene, kp)
         static = rest
-        if kp is not None and any(p is not None for p in self.part + self.held):  # what it holds moves
+        if kp is not None and any(p is not None for p in self.part):  # what the hand pulls is not static
             static = rest[np.linalg.norm(rest - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) > MOVING_PART]
         T_cam_ref = self.odometry.update(static)
         if T_cam_ref is None:
@@ -296,7 +296,8 @@ class _Tracking:
                     arrived, left, self.held[k] = self.reached[k]
                     dist[k, arrived:left + 1] = 0.0  # the fingers were on it while the pinch stayed, hidden
                     self.reached[k] = None
-            model = model[~gone]
+            if self.held[k] is None:  # a held model moves with the hand's noisy pose: nothing to see through
+                model = model[~gone]
             if self.part[k] is not None and T_grip is not None:  # the gripped part has moved with the hand
                 model = np.concatenate([model, geo.transform_points(T_grip, self.part[k])])
             models.append(model)
