@@ -19,6 +19,9 @@ def test_true_events_are_the_5mm_rule_on_the_true_gaps(tmp_path):
                                      {"frame": 40, "event": "open", "object": "cup"}]
     with pytest.raises(UserError, match="synthesise it again"):
         true_events(tmp_path / "missing")
+    (tmp_path / "contact_gaps.npz").write_text("not an npz")
+    with pytest.raises(UserError, match="not a readable .npz"):
+        true_events(tmp_path)
 
 
 def test_a_tracked_cluster_is_the_true_object_it_moves_with():

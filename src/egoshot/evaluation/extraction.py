@@ -49,14 +49,22 @@ def _match_object(T_cam_obj: np.ndarray, T_wc: np.ndarray, true_poses: dict, ref
     return name, np.linalg.inv(true_poses[name][ref]) @ T_world_demo
 
 
-def true_events(truth: Path, close_below: float = EventConfig.close_below) -> list[dict]:
-    """[{"frame", "event", "object"}]: the close/open events of the true hand-object gaps (no noise,
-    so no hysteresis band: the gap crossing ``close_below`` either way, for 3 frames to open)."""
+def contact_gaps(truth: Path) -> tuple[list[str], np.ndarray]:
+    """(object names, true hand-object gaps (K objects, N frames)) of a synthetic recording's truth."""
     path = truth / "contact_gaps.npz"
     if not path.is_file():
         raise UserError(f"{truth} has no contact_gaps.npz (made by an older egoshot synth): synthesise it again")
-    with np.load(path) as z:
-        names, gaps = z.files, np.stack([z[k] for k in z.files])
+    try:
+        with np.load(path) as z:
+            return list(z.files), np.stack([z[k] for k in z.files])
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path} is not a readable .npz ({e}); synthesise the recording again") from None
+
+
+def true_events(truth: Path, close_below: float = EventConfig.close_below) -> list[dict]:
+    """[{"frame", "event", "object"}]: the close/open events of the true hand-object gaps (no noise,
+    so no hysteresis band: the gap crossing ``close_below`` either way, for 3 frames to open)."""
+    names, gaps = contact_gaps(truth)
     config = EventConfig(close_below=close_below, open_above=close_below, open_frames=3)
     events = gripper_events(gaps, np.arange(gaps.shape[1]), config)
     return [{**e, "object": names[e["object"]]} for e in events]
@@ -94,8 +102,7 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
 
     # Segments: PELT on the true signals, with the demo's settings, against the demo's segments.
     seg_config = SegmentConfig(**demo.meta.get("config", {}).get("segments", {}))
-    with np.load(truth / "contact_gaps.npz") as z:
-        true_dist = np.minimum(np.min([z[k][f] for k in z.files], axis=0), FAR)
+    true_dist = np.minimum(contact_gaps(truth)[1][:, f].min(axis=0), FAR)
     act = directional_actions(G_true, f, demo.fps, np.zeros(len(f)))
     signals = np.column_stack([np.linalg.norm(act[:, :3], axis=1), np.linalg.norm(act[:, 3:6], axis=1), true_dist])
     true_segments = interaction_segments(truth_events, f[change_points(signals, seg_config)], int(f[0]))
