@@ -112,10 +112,10 @@ def seen_through(model_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tup
     return seen > z + SEE_THROUGH, inside & (seen > 0)
 
 
-def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.ndarray, T_cam_obj: np.ndarray
-                         ) -> float:
-    """The gap (m) between the object's model and the observed surface of the thumb's and the index
-    finger's tips -- the larger of the two, since a pinch needs both -- robust to stray points.
+def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model: cKDTree, T_cam_obj: np.ndarray) -> float:
+    """The gap (m) between the object's model (a tree of its camera-frame points) and the observed
+    surface of the thumb's and the index finger's tips -- the larger of the two, since a pinch needs
+    both -- robust to stray points.
 
     Hand points that lie on the model (within a voxel) are the object itself, seen between the
     fingers; those at the table (the object frame's z = 0) are the table.  A fingertip with no
@@ -124,14 +124,13 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model_cam: np.
     if kp is None or len(hand) == 0:
         return np.inf
     hand = hand[geo.transform_points(np.linalg.inv(T_cam_obj), hand)[:, 2] > TABLE_CLEARANCE]
-    tree = cKDTree(model_cam)
     gaps = []
     for a, b in ((THUMB_TIP - 1, THUMB_TIP), (INDEX_TIP - 1, INDEX_TIP)):
         tip = hand[_segment_distance(hand, kp[a], kp[b])[:, 0] < HAND_CLEARANCE]
         if not len(tip):
             gaps.append(np.inf)  # this fingertip is not seen
             continue
-        d = tree.query(tip)[0]
+        d = model.query(tip)[0]
         d = np.sort(d[d > ON_MODEL]) - ON_MODEL  # the gap beyond the model's own thickness
         gaps.append(float(d[min(2, len(d) - 1)]) if len(d) else np.inf)  # all on the object: the tip is hidden
     return max(gaps)
@@ -300,16 +299,16 @@ class _Tracking:
                 model = model[~gone]
             if self.part[k] is not None and T_grip is not None:  # the gripped part has moved with the hand
                 model = np.concatenate([model, geo.transform_points(T_grip, self.part[k])])
-            models.append(model)
+            models.append(cKDTree(model))  # each frame's model, queried by every object's distance
             if T_grip is not None and tr.portable and self.held[k] is None and len(model) and (
-                    cKDTree(model).query(T_grip[:3, 3])[0] < REACH):
+                    models[k].query(T_grip[:3, 3])[0] < REACH):
                 staying = self.reached[k] is not None and i - self.reached[k][1] <= STAY_GAP
                 self.reached[k] = (self.reached[k][0] if staying else i, i, np.linalg.inv(T_grip) @ tr.T)
         for k, tr in enumerate(self.trackers):
             fingers = hand
             for j, other in enumerate(models):  # what the fingers hold (or just put down) is not the hand
-                if j != k and len(other) and len(fingers):
-                    fingers = fingers[cKDTree(other).query(fingers, distance_upper_bound=ON_MODEL)[0] > ON_MODEL]
+                if j != k and other.n and len(fingers):
+                    fingers = fingers[other.query(fingers, distance_upper_bound=ON_MODEL)[0] > ON_MODEL]
             dist[k, i] = hand_object_distance(fingers, kp, models[k], tr.T)
         if T_grip is None:
             return True  # holding is judged only where the hand is seen
