@@ -248,6 +248,8 @@ class _Tracking:
     moves with the hand.  Where the hand is away from an object, ICP corrects its pose a little (it
     may have been moved unseen).  A released object is put down upright and may be
     corrected more, once: its carried pose holds the hand's rotation noise times the lever arm.
+    Where the camera's pose is lost, each object is followed in the camera's frame instead
+    (``_without_camera``) until the camera is found again.
     """
 
     def __init__(self, trackers: list[ObjectTracker], odometry: SceneOdometry, plane: Plane):
@@ -287,7 +289,7 @@ class _Tracking:
         return True
 
     def step(self, depth, K, kp, masks, config, i, dist) -> bool:
-        """Frame i; False if the camera's pose cannot be found in it."""
+        """Frame i; False if the objects' poses cannot be found in it."""
         scene = _scene(depth, K, config)
         hand, rest = hand_points(scene, kp)
         static = rest
