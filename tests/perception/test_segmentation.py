@@ -173,7 +173,7 @@ def test_a_lost_camera_is_relocalised_against_the_first_frame():
 
     rng = np.random.default_rng(0)
     scene = _workspace(rng)
-    odo = SceneOdometry(scene)
+    odo = SceneOdometry(scene, TABLE.normal)
     T_move = geo.make_T(Rotation.from_rotvec(np.radians(40) * N).as_matrix(), 0.25 * E1)  # camera from ref
     moved = geo.transform_points(T_move, scene)
     for _ in range(12):
@@ -182,39 +182,3 @@ def test_a_lost_camera_is_relocalised_against_the_first_frame():
     assert T is not None
     err = T @ np.linalg.inv(T_move)
     assert np.linalg.norm(err[:3, 3]) < 0.01 and geo.rotation_angle(err[:3, :3]) < np.radians(1)
-
-
-def test_objects_are_followed_where_the_camera_pose_is_lost():
-    """Without a camera pose (a scene of little but the table), a standing object is found by ICP
-    from its pose the frame before, as the camera moves; a held one moves with the hand; an object
-    that cannot be seen loses the frame."""
-    from egoshot.data.extract import ExtractConfig, _Tracking
-
-    rng = np.random.default_rng(1)
-    box, cup = _box(rng, (0.08, 0.05, 0.10), spacing=0.003), _box(rng, (0.05, 0.05, 0.07), at=(0.2, 0.1))
-    trackers = [ObjectTracker(name, c, object_frame(c, TABLE)) for name, c in (("object_0", box), ("object_1", cup))]
-    tracking = _Tracking(trackers, None, TABLE)
-    T_grip = np.eye(4)
-    tracking.held[1] = np.linalg.inv(T_grip) @ trackers[1].T
-    moved, T_true = _move(np.concatenate([_table(rng), box]), trackers[0].T, [0.008, -0.006, 0.004], 1.5)
-    T_hand = geo.make_T(np.eye(3), [0.01, 0.02, 0.0])
-    assert tracking._without_camera(moved, moved[:0], None, T_hand, None, None, None, ExtractConfig())
-    assert np.linalg.norm(trackers[0].T[:3, 3] - T_true[:3, 3]) < 0.003
-    assert np.allclose(trackers[1].T, T_hand @ tracking.held[1])
-    assert not tracking._without_camera(moved[:100], moved[:0], None, T_hand, None, None, None, ExtractConfig())
-
-
-def test_a_scene_that_leaves_a_direction_free_gives_no_camera_pose():
-    """The table and one long wall pin five of the six degrees of freedom: ICP would slide along the
-    wall, so the frame is lost, though many of its surfaces are not table-parallel; the workspace
-    with boxes facing several ways is not."""
-    from egoshot.perception.tracking import SceneOdometry
-
-    rng = np.random.default_rng(2)
-    scene = _workspace(rng)
-    odo = SceneOdometry(scene)
-    a, h = np.meshgrid(np.arange(-0.4, 0.4, 0.005), np.arange(0.0, 0.3, 0.005))
-    wall = C0 + 0.2 * E2 + a.reshape(-1, 1) * E1 + h.reshape(-1, 1) * N
-    assert odo.update(np.concatenate([_table(rng, 0.008), wall])) is None
-    T = odo.update(scene)
-    assert T is not None and np.linalg.norm(T[:3, 3]) < 0.005

@@ -41,8 +41,7 @@ from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points,
 from egoshot.motion.trajectory import directional_actions, hampel, runs, smooth, smooth_poses
 from egoshot.perception.lifting import lift_hand
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
-from egoshot.perception.tracking import (CAMERA_STEP, MAX_STEP, RELEASE_STEP, ObjectTracker, SceneOdometry,
-                                        object_frame, settle)
+from egoshot.perception.tracking import MAX_STEP, RELEASE_STEP, ObjectTracker, SceneOdometry, object_frame, settle
 from egoshot.recording.reader import Recording
 
 MAX_RANGE = 1.5  # m: depth beyond this is the room, not the task
@@ -57,7 +56,6 @@ SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no long
 REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fingers on it, maybe hidden)
 TAKEN_SHARE, TAKEN_WITHIN = 0.6, 30  # an object this much seen through within 30 frames of a reach is taken
 STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
-HAND_UNSEEN = (10, 0.15, 0.01)  # frames, m, m/frame: a hand missed this recently is within r + v * frames
 GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
 BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
@@ -198,7 +196,7 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                 continue
             plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
             trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
-            odometry = SceneOdometry(hand_points(_scene(depth, K, config), kp)[1])
+            odometry = SceneOdometry(hand_points(_scene(depth, K, config), kp)[1], plane.normal)
             state = _Tracking(trackers, odometry, plane)
             T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
             dist = np.full((len(trackers), n), np.inf)
@@ -248,8 +246,6 @@ class _Tracking:
     moves with the hand.  Where the hand is away from an object, ICP corrects its pose a little (it
     may have been moved unseen).  A released object is put down upright and may be
     corrected more, once: its carried pose holds the hand's rotation noise times the lever arm.
-    Where the camera's pose is lost, each object is followed in the camera's frame instead
-    (``_without_camera``) until the camera is found again.
     """
 
     def __init__(self, trackers: list[ObjectTracker], odometry: SceneOdometry, plane: Plane):
@@ -264,55 +260,19 @@ class _Tracking:
         # object: if it is then taken away unseen, the hand took it; its fingers closed on arrival
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
-        self.posed = True  # the last frame gave every object's pose
-        self.hand_seen: tuple[np.ndarray, int] | None = None  # (the hand's centre, first camera's frame; frame)
-        self.moved: list[np.ndarray] = []  # first camera's frame: where fixed objects' parts were gripped and left
-
-    def _without_camera(self, rest, hand, kp, T_grip, depth, K, masks, config) -> bool:
-        """The objects' poses in a frame whose camera pose is lost (a scene of little more than the
-        table, or one that changed): a held object's from the hand, each other's by ICP from its pose in
-        the frame before, which the camera cannot have moved far from.  False if one cannot be found."""
-        for k, tr in enumerate(self.trackers):
-            if self.held[k] is not None:
-                if T_grip is None:
-                    return False
-                tr.hold(T_grip @ self.held[k])
-                continue
-            points = rest if masks is None else backproject(depth, K, config.depth_stride,
-                                                            masks == int(tr.name.split("_")[1]))
-            near = tr.near(points, tr.T)
-            if kp is not None and (len(tr.near(hand, tr.T)) or self.part[k] is not None):
-                near = near[np.linalg.norm(near - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) > MOVING_PART]
-            near = near[geo.transform_points(np.linalg.inv(tr.T), near)[:, 2] > TABLE_CLEARANCE]
-            if not tr.update(near, tr.T, max_step=CAMERA_STEP):
-                return False
-        return True
 
     def step(self, depth, K, kp, masks, config, i, dist) -> bool:
-        """Frame i; False if the objects' poses cannot be found in it."""
+        """Frame i; False if the camera's pose cannot be found in it."""
         scene = _scene(depth, K, config)
         hand, rest = hand_points(scene, kp)
         static = rest
         if kp is not None and any(p is not None for p in self.part):  # what the hand pulls is not static
             static = rest[np.linalg.norm(rest - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) > MOVING_PART]
-        if kp is None and self.hand_seen is not None and i - self.hand_seen[1] <= HAND_UNSEEN[0]:
-            # The detector missed the hand, but it is still in the depth, about where it was last seen
-            # (a moving hand is much of the scene in a view half turned away; ICP would follow it).
-            centre = geo.transform_points(self.odometry.T_cam_ref, self.hand_seen[0][None])[0]
-            radius = HAND_UNSEEN[1] + HAND_UNSEEN[2] * (i - self.hand_seen[1])
-            static = static[np.linalg.norm(static - centre, axis=1) > radius]
-        if self.moved:  # nor is where a part was taken from and where it was left (a drawer open, a lid up)
-            zones = geo.transform_points(self.odometry.T_cam_ref, np.array(self.moved))
-            static = static[cKDTree(zones).query(static, distance_upper_bound=MOVING_PART)[0] > MOVING_PART]
         T_cam_ref = self.odometry.update(static)
-        T_grip = gripper_from_hand(kp)[0] if kp is not None else None
-        if kp is not None and T_cam_ref is not None:
-            self.hand_seen = (geo.transform_points(np.linalg.inv(T_cam_ref), kp.mean(axis=0)[None])[0], i)
         if T_cam_ref is None:
-            self.posed = self.posed and self._without_camera(rest, hand, kp, T_grip, depth, K, masks, config)
-            if not self.posed:
-                return False
-        for k, tr in enumerate(self.trackers if T_cam_ref is not None else []):
+            return False
+        T_grip = gripper_from_hand(kp)[0] if kp is not None else None
+        for k, tr in enumerate(self.trackers):
             if self.held[k] is not None and T_grip is not None:
                 self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_grip @ self.held[k]
             T = T_cam_ref @ self.T_ref_obj[k]
@@ -326,7 +286,6 @@ class _Tracking:
                     self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ tr.T
                     self.released[k] = False
             tr.hold(T_cam_ref @ self.T_ref_obj[k])
-        self.posed = True
         models = []
         for k, tr in enumerate(self.trackers):
             model = tr.points_cam()
@@ -372,11 +331,7 @@ class _Tracking:
                 model = tr.points_cam()
                 patch = model[np.linalg.norm(model - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) < GRIPPED_PART]
                 self.part[k] = geo.transform_points(np.linalg.inv(T_grip), patch)
-                self.moved.append(geo.transform_points(np.linalg.inv(self.odometry.T_cam_ref), T_grip[None, :3, 3])[0])
             elif self.apart[k] >= ev.open_frames:
-                if self.part[k] is not None:
-                    self.moved.append(
-                        geo.transform_points(np.linalg.inv(self.odometry.T_cam_ref), T_grip[None, :3, 3])[0])
                 if self.held[k] is not None:
                     self.T_ref_obj[k] = settle(self.T_ref_obj[k], self.plane, tr.points.mean(axis=0))
                     self.released[k] = True

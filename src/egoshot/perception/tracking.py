@@ -10,10 +10,7 @@ from egoshot.perception.segmentation import Plane, to_cloud
 ICP_POINTS = 800
 ICP_DISTANCES = (0.02, 0.008)  # m: correspondence distances of the two ICP stages
 LOST_FITNESS = 0.25  # scene odometry: below this share of matched keyframe points the fit is not trusted
-# Scene odometry: the smallest eigenvalue of the sum of n n^T over the scene's (voxel) normals says how
-# many surfaces face the direction the scene pins down least; under this, ICP slides that way (the
-# table and one face of a cabinet, seen while the camera glances away, leave one direction free).
-MIN_CONSTRAINT = 10.0
+MIN_STRUCTURE = 250  # scene odometry: fewer points off table-parallel planes than this is degenerate
 PORTABLE_SIZE = 0.18  # m: wider objects (cabinets, boxes, scales) are never carried by the hand
 MAX_STEP = (0.02, np.radians(5))  # ICP may correct a prediction by at most this much per frame
 RELEASE_STEP = (0.10, np.radians(30))  # ...and a just-released object's, carried on the hand's noisy pose
@@ -123,14 +120,13 @@ class SceneOdometry:
 
     Each frame's scene (hand removed) is aligned to a keyframe's by robust point-to-plane ICP; when
     less of the keyframe is still seen, the current frame becomes the keyframe, so drift grows only
-    at keyframe changes.  A frame that fits badly, or whose surfaces leave a direction free (the
-    table alone fixes three of the six degrees of freedom; one wall more, five), is lost: no pose,
-    and the next frames are matched from the last good pose until one fits again.  'ref' is the
-    camera at the first frame: the world frame.
+    at keyframe changes.  A frame that fits badly, or that shows little but the table (a plane fixes
+    only three of the six degrees of freedom), is lost: no pose, and the next frames are matched from
+    the last good pose until one fits again.  'ref' is the camera at the first frame: the world frame.
     """
 
-    def __init__(self, scene: np.ndarray, voxel: float = 0.01, min_fitness: float = 0.5):
-        self.voxel, self.min_fitness = voxel, min_fitness
+    def __init__(self, scene: np.ndarray, up_ref: np.ndarray, voxel: float = 0.01, min_fitness: float = 0.5):
+        self.voxel, self.min_fitness, self.up_ref = voxel, min_fitness, up_ref
         self.T_cam_key = np.eye(4)  # the current camera from the keyframe's
         self.T_key_ref = np.eye(4)
         self._velocity = np.eye(4)
@@ -185,8 +181,8 @@ class SceneOdometry:
             self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
             return self.T_cam_ref
         target = self._cloud(scene)
-        normals = np.asarray(target.normals)
-        if np.linalg.eigvalsh(normals.T @ normals)[0] < MIN_CONSTRAINT:
+        up = (T @ np.linalg.inv(self.T_key_ref))[:3, :3] @ self.up_ref
+        if np.sum(np.abs(np.asarray(target.normals) @ up) < 0.9) < MIN_STRUCTURE:
             return self._lose()
         T, fitness = self._register(self._key, target, T)
         good = fitness >= LOST_FITNESS and self._plausible(T)
