@@ -50,6 +50,7 @@ def test_grasp_keyframe_and_object_relative_approach(demo_path, rec):
     assert scores["object"] == "grape"  # the object the hand picks is the demo's interactive object
     # Up to the grasp, the camera's motion cancels: the approach in the grape's frame is right to ~1 cm.
     assert scores["approach_position_rmse_m"] < 0.015
+    assert 0 < scores["frames_kept_share"] <= scores["hand_detection_rate"] <= 1  # kept frames have a hand
 
 
 def test_existing_output_is_not_overwritten(demo_path, rec, capsys):

@@ -118,7 +118,11 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
         "events_found": len(demo.events), "events_true": len(truth_events),
         "event_error_frames": int(max(ev_err)) if ev_err else None,
         "segment_error_frames": int(max(seg_err)) if seg_err else None,
-        "hand_detection_rate": float(demo.hand_visible.mean()),
+        # Found by the detector, and kept (the same hand, lifted, the camera's pose known): apart, they
+        # tell a hand the detector missed from frames lost to the scene odometry.
+        "hand_detection_rate": demo.meta["frames_found"] / len(demo.hand_visible) if "frames_found" in demo.meta
+        else None,
+        "frames_kept_share": float(demo.hand_visible.mean()),
         "true_hand_visible_share": float(events_true.get("hand_visible_share", np.nan)),
         "demo_events": [(e["frame"], e["event"]) for e in demo.events],
         "true_event_frames": [(e["frame"], e["event"]) for e in truth_events],
