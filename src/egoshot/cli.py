@@ -173,11 +173,13 @@ def cmd_score_extraction(args) -> int:
     from egoshot.evaluation.extraction import score_extraction
 
     scores = score_extraction(args.demo, args.truth)
+    rate = scores["hand_detection_rate"]
+    found = "? (a demo from an older egoshot)" if rate is None else f"{100 * rate:.0f}%"
     print(f"gripper position RMSE {100 * scores['gripper_position_rmse_m']:.2f} cm (object frame: "
           f"{scores['object']}), rotation {scores['gripper_rotation_error_deg']:.1f} deg, events in order: "
           f"{scores['events_in_order']} (error {scores['event_error_frames']} frames), segment starts error "
-          f"{scores['segment_error_frames']} frames, hand found in {100 * (scores['hand_detection_rate'] or 0):.0f}% "
-          f"of frames, kept in {100 * scores['frames_kept_share']:.0f}%")
+          f"{scores['segment_error_frames']} frames, hand found in {found} of frames, "
+          f"kept in {100 * scores['frames_kept_share']:.0f}%")
     if args.json:
         print(json.dumps(scores))
     return 0

@@ -121,7 +121,7 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
         # Found by the detector, and kept (the same hand, lifted, the camera's pose known): apart, they
         # tell a hand the detector missed from frames lost to the scene odometry.
         "hand_detection_rate": demo.meta["frames_found"] / len(demo.hand_visible) if "frames_found" in demo.meta
-        else None,
+        else None,  # a demo from before frames_found was recorded
         "frames_kept_share": float(demo.hand_visible.mean()),
         "true_hand_visible_share": float(events_true.get("hand_visible_share", np.nan)),
         "demo_events": [(e["frame"], e["event"]) for e in demo.events],
