@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from egoshot.motion.trajectory import directional_actions, hampel, runs, smooth, smooth_poses
+from egoshot.motion.trajectory import directional_actions, hampel, runs, smooth, smooth_poses, smooth_series
 
 
 def test_runs_split_at_gaps_and_breaks():
@@ -24,6 +24,23 @@ def test_smooth_has_no_lag_and_removes_noise():
     assert np.all(np.abs(res.mean(axis=0)) < 0.0005)
     assert np.all(res.std(axis=0) < 0.5 * (noisy - truth).std(axis=0))
     assert np.array_equal(smooth(noisy[:4], 15), noisy[:4])  # too short: left as is
+
+
+def test_smoothing_spans_missed_frames_on_their_times():
+    """Samples of a curve with frames missed here and there (as where the hand or the camera's pose is
+    lost) are smoothed over the gaps, fitted on the frames' times (no bias where the gaps are uneven);
+    a gap longer than half the window, or a break, is not smoothed over."""
+    rng = np.random.default_rng(3)
+    frames = np.flatnonzero(rng.random(300) > 0.35)  # a third of the frames missed, single and in runs
+    truth = np.stack([0.0001 * (frames - 150.0) ** 2, 0.01 * frames], axis=1)
+    noisy = truth + rng.normal(0, 0.003, truth.shape)
+    res = smooth_series(noisy, frames, 15) - truth
+    assert np.all(np.abs(res.mean(axis=0)) < 0.001)  # a lag of one frame would bias the ramp by 0.01
+    assert np.all(res.std(axis=0) < 0.5 * (noisy - truth).std(axis=0))
+    step = np.where(np.arange(40) < 20, 0.0, 1.0)[:, None]  # a jump across a long gap, then a break
+    gap = np.concatenate([np.arange(20), np.arange(30, 50)])
+    assert np.allclose(smooth_series(step, gap, 9), step)
+    assert np.allclose(smooth_series(step, np.arange(40), 9, breaks=[20]), step)
 
 
 def test_hampel_replaces_a_single_outlier():

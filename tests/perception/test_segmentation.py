@@ -173,7 +173,7 @@ def test_a_lost_camera_is_relocalised_against_the_first_frame():
 
     rng = np.random.default_rng(0)
     scene = _workspace(rng)
-    odo = SceneOdometry(scene, TABLE.normal)
+    odo = SceneOdometry(scene)
     T_move = geo.make_T(Rotation.from_rotvec(np.radians(40) * N).as_matrix(), 0.25 * E1)  # camera from ref
     moved = geo.transform_points(T_move, scene)
     for _ in range(12):
@@ -182,3 +182,19 @@ def test_a_lost_camera_is_relocalised_against_the_first_frame():
     assert T is not None
     err = T @ np.linalg.inv(T_move)
     assert np.linalg.norm(err[:3, 3]) < 0.01 and geo.rotation_angle(err[:3, :3]) < np.radians(1)
+
+
+@pytest.mark.parametrize("view, expected", [("table", True), ("table and a wall", True), ("workspace", False)])
+def test_views_that_let_the_camera_slide_are_degenerate(view, expected):
+    """The table alone lets ICP slide the camera along it, a table and one wall along the wall; boxes
+    of several orientations hold it."""
+    from egoshot.perception.tracking import SceneOdometry, degenerate
+
+    rng = np.random.default_rng(0)
+    a, h = np.meshgrid(np.arange(-0.4, 0.4, 0.005), np.arange(0.04, 0.3, 0.005))
+    wall = C0 + a.reshape(-1, 1) * E1 + 0.28 * E2 + h.reshape(-1, 1) * N  # a cabinet front on legs: one plane
+    wall += rng.normal(0, 0.001, wall.shape)
+    scene = {"table": _table(rng), "table and a wall": np.concatenate([_table(rng), wall]),
+             "workspace": _workspace(rng)}[view]
+    odo = SceneOdometry(_workspace(rng))
+    assert degenerate(odo._cloud(scene)) is expected

@@ -38,7 +38,7 @@ from egoshot.io import atomic_folder
 from egoshot.motion.gripper import INDEX_TIP, THUMB_TIP, gripper_from_hand
 from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, closed_status, gripper_events,
                                       interaction_segments)
-from egoshot.motion.trajectory import directional_actions, hampel, runs, smooth, smooth_poses
+from egoshot.motion.trajectory import directional_actions, smooth_poses, smooth_series
 from egoshot.perception.lifting import lift_hand
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
 from egoshot.perception.tracking import MAX_STEP, RELEASE_STEP, ObjectTracker, SceneOdometry, object_frame, settle
@@ -52,6 +52,7 @@ ON_MODEL = 0.003  # m: a scene point this close to an object's model is the obje
 HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or bones are the hand
 FOREARM = (0.30, 0.05)  # m: length and radius of the forearm behind the wrist, removed like the hand
 MOVING_PART = 0.15  # m: while the fingers hold a fixed object, the scene this near them may move with them
+CARRIED = 0.08  # m: a carried object is within this of where it was a frame ago, when the hand is not seen
 SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no longer there
 REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fingers on it, maybe hidden)
 TAKEN_SHARE, TAKEN_WITHIN = 0.6, 30  # an object this much seen through within 30 frames of a reach is taken
@@ -196,7 +197,7 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                 continue
             plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
             trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
-            odometry = SceneOdometry(hand_points(_scene(depth, K, config), kp)[1], plane.normal)
+            odometry = SceneOdometry(hand_points(_scene(depth, K, config), kp)[1])
             state = _Tracking(trackers, odometry, plane)
             T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
             dist = np.full((len(trackers), n), np.inf)
@@ -265,13 +266,17 @@ class _Tracking:
         """Frame i; False if the camera's pose cannot be found in it."""
         scene = _scene(depth, K, config)
         hand, rest = hand_points(scene, kp)
-        static = rest
-        if kp is not None and any(p is not None for p in self.part):  # what the hand pulls is not static
-            static = rest[np.linalg.norm(rest - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) > MOVING_PART]
-        T_cam_ref = self.odometry.update(static)
+        T_grip = gripper_from_hand(kp)[0] if kp is not None else None
+        static = np.ones(len(rest), bool)  # what moves with the hand is not the static scene:
+        if kp is not None and any(p is not None for p in self.part):  # what the fingers pull or lift,
+            static &= np.linalg.norm(rest - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) > MOVING_PART
+        for k, tr in enumerate(self.trackers):  # and what they carry (about where it was, if the hand is unseen)
+            if self.held[k] is not None:
+                T = tr.T if T_grip is None else T_grip @ self.held[k]
+                static &= np.linalg.norm(rest - T[:3, 3], axis=1) > tr.radius + (CARRIED if T_grip is None else 0.02)
+        T_cam_ref = self.odometry.update(rest[static])
         if T_cam_ref is None:
             return False
-        T_grip = gripper_from_hand(kp)[0] if kp is not None else None
         for k, tr in enumerate(self.trackers):
             if self.held[k] is not None and T_grip is not None:
                 self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_grip @ self.held[k]
@@ -361,7 +366,7 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     width = np.linalg.norm(kp_cam[frames, THUMB_TIP] - kp_cam[frames, INDEX_TIP], axis=1)
     dist = dist_all[:, frames]
     distance = np.minimum(dist.min(axis=0), FAR)
-    opening = np.concatenate([smooth(hampel(width[r, None]), config.smoothing_window)[:, 0] for r in runs(frames)])
+    opening = smooth_series(width[:, None], frames, config.smoothing_window)[:, 0]
     pinch = np.stack([(np.linalg.inv(T_cam_objs[k, frames]) @ grip_cam)[:, :3, 3] for k in range(len(trackers))])
     events = gripper_events(dist, frames, config.events, opening, pinch)
     if not any(e["event"] == "close" for e in events) and not config.allow_no_events:
@@ -377,8 +382,7 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     T_obj_grip_raw = np.linalg.inv(T_cam_obj[frames]) @ grip_cam
     breaks = [e["frame"] for e in events]
     T_obj_grip = smooth_poses(T_obj_grip_raw, frames, config.smoothing_window, breaks)
-    for run in runs(frames, breaks):
-        width[run] = smooth(hampel(width[run, None]), config.smoothing_window)[:, 0]
+    width = smooth_series(width[:, None], frames, config.smoothing_window, breaks)[:, 0]
     closed = closed_status(frames, events)
     actions = directional_actions(T_obj_grip, frames, rec.fps, closed)
     signals = np.column_stack([np.linalg.norm(actions[:, :3], axis=1), np.linalg.norm(actions[:, 3:6], axis=1),

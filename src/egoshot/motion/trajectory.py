@@ -3,19 +3,19 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from egoshot import geometry as geo
 
 
-def runs(frames: np.ndarray, breaks: np.ndarray | list[int] = ()) -> list[slice]:
-    """Slices of ``frames`` (sorted recording frames) that are contiguous and do not cross a break.
+def runs(frames: np.ndarray, breaks: np.ndarray | list[int] = (), max_gap: int = 1) -> list[slice]:
+    """Slices of ``frames`` (sorted recording frames) without a jump over ``max_gap`` frames (1: contiguous)
+    and without crossing a break.
 
     A break at frame b starts a new run at the first sample with frame >= b, so that smoothing never
     mixes samples from before and after an event.
     """
-    cut = np.flatnonzero(np.diff(frames) > 1) + 1
+    cut = np.flatnonzero(np.diff(frames) > max_gap) + 1
     cut = np.union1d(cut, np.searchsorted(frames, np.asarray(breaks, int)))
     edges = np.unique(np.concatenate([[0], cut, [len(frames)]])).astype(int)
     return [slice(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
@@ -35,24 +35,42 @@ def hampel(x: np.ndarray, window: int = 7, n_sigmas: float = 3.0) -> np.ndarray:
     return out
 
 
-def smooth(x: np.ndarray, window: int) -> np.ndarray:
-    """Centred (zero-lag) Savitzky-Golay smoothing of (T, D) samples; short runs are left as they are."""
-    w = min(window, len(x) if len(x) % 2 else len(x) - 1)
-    if w < 5:
-        return x.copy()
-    return savgol_filter(x, w, 2, axis=0, mode="interp")
+def smooth(x: np.ndarray, window: int, t: np.ndarray | None = None) -> np.ndarray:
+    """Centred (zero-lag) smoothing of (T, D) samples taken at frames ``t`` (default 0, 1, ...): each
+    becomes the value at its frame of the least-squares quadratic through the samples within
+    window / 2 frames of it -- Savitzky-Golay, on the frames' times, so that frames missed between
+    samples neither shorten the window nor bend the fit.  Short runs are left as they are."""
+    t = np.arange(len(x)) if t is None else np.asarray(t, float)
+    out = np.array(x, float)
+    if len(x) < 5:
+        return out
+    for i in range(len(x)):
+        near = np.flatnonzero(np.abs(t - t[i]) <= window // 2)
+        if len(near) >= 5:  # a quadratic through fewer would follow the noise
+            A = np.vander(t[near] - t[i], 3)
+            out[i] = np.linalg.lstsq(A, x[near], rcond=None)[0][-1]
+    return out
+
+
+def smooth_series(x: np.ndarray, frames: np.ndarray, window: int, breaks=()) -> np.ndarray:
+    """(M, D) samples at recording ``frames`` with outliers removed (Hampel) and smoothed, within each
+    stretch between ``breaks``; a stretch runs over gaps of missed frames shorter than half the window."""
+    out = np.array(x, float)
+    for run in runs(frames, breaks, max_gap=window // 2):
+        out[run] = smooth(hampel(out[run]), window, frames[run])
+    return out
 
 
 def smooth_poses(T: np.ndarray, frames: np.ndarray, window: int, breaks=()) -> np.ndarray:
-    """(M, 4, 4) poses smoothed within each run: positions by Hampel + Savitzky-Golay, rotations as
-    sign-continuous quaternions smoothed the same way and renormalised."""
+    """(M, 4, 4) poses at recording ``frames`` smoothed as ``smooth_series`` does: positions, and
+    rotations as sign-continuous quaternions, renormalised."""
     out = T.copy()
-    for run in runs(frames, breaks):
-        p = smooth(hampel(T[run, :3, 3]), window)
+    for run in runs(frames, breaks, max_gap=window // 2):
+        p = smooth(hampel(T[run, :3, 3]), window, frames[run])
         q = Rotation.from_matrix(T[run, :3, :3]).as_quat()
         flip = np.cumprod(np.where(np.sum(q[1:] * q[:-1], axis=1) < 0, -1, 1))
         q[1:] *= flip[:, None]
-        q = smooth(q, window)
+        q = smooth(hampel(q), window, frames[run])
         out[run, :3, :3] = Rotation.from_quat(q / np.linalg.norm(q, axis=1, keepdims=True)).as_matrix()
         out[run, :3, 3] = p
     return out

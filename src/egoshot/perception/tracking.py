@@ -10,13 +10,14 @@ from egoshot.perception.segmentation import Plane, to_cloud
 ICP_POINTS = 800
 ICP_DISTANCES = (0.02, 0.008)  # m: correspondence distances of the two ICP stages
 LOST_FITNESS = 0.25  # scene odometry: below this share of matched keyframe points the fit is not trusted
-MIN_STRUCTURE = 250  # scene odometry: fewer points off table-parallel planes than this is degenerate
+MIN_CONSTRAINT = 10.0  # scene odometry: a view whose weakest shift fewer normals resist is degenerate
 PORTABLE_SIZE = 0.18  # m: wider objects (cabinets, boxes, scales) are never carried by the hand
 MAX_STEP = (0.02, np.radians(5))  # ICP may correct a prediction by at most this much per frame
 RELEASE_STEP = (0.10, np.radians(30))  # ...and a just-released object's, carried on the hand's noisy pose
 RELOCALISE_VOXEL = 0.02  # m: point spacing for relocalising a lost camera by features
 RELOCALISE_EVERY = 3  # frames: a lost camera is relocalised on every 3rd (it costs ~10 frames' tracking)
 CAMERA_STEP = (0.03, np.radians(10))  # a camera held or worn by a person moves at most this much per frame
+CAMERA_REACH = 10  # ...and, however long it was lost, no farther than in this many frames (30 cm, 100 deg)
 
 
 def settle(T_obj: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
@@ -115,18 +116,27 @@ class ObjectTracker:
         return ok
 
 
+def degenerate(cloud) -> bool:
+    """Whether point-to-plane ICP on ``cloud`` (with normals) can slide the camera unseen: the table
+    alone lets it slide anywhere along the table, a table and one cabinet face along their edge.  The
+    smallest eigenvalue of sum(n n^T) counts the normals that resist the weakest shift.  (Turns are
+    not tested: in the synthetic takes measured, the table and any object outline fixed them.)"""
+    n = np.asarray(cloud.normals)
+    return bool(np.linalg.eigvalsh(n.T @ n)[0] < MIN_CONSTRAINT)
+
+
 class SceneOdometry:
     """The camera's motion from the static scene (table, furniture, objects): T_cam_ref per frame.
 
     Each frame's scene (hand removed) is aligned to a keyframe's by robust point-to-plane ICP; when
     less of the keyframe is still seen, the current frame becomes the keyframe, so drift grows only
-    at keyframe changes.  A frame that fits badly, or that shows little but the table (a plane fixes
-    only three of the six degrees of freedom), is lost: no pose, and the next frames are matched from
-    the last good pose until one fits again.  'ref' is the camera at the first frame: the world frame.
+    at keyframe changes.  A frame that fits badly, or whose scene leaves a motion unconstrained (see
+    ``degenerate``), is lost: no pose, and the next frames are matched from the last good pose until
+    one fits again.  'ref' is the camera at the first frame: the world frame.
     """
 
-    def __init__(self, scene: np.ndarray, up_ref: np.ndarray, voxel: float = 0.01, min_fitness: float = 0.5):
-        self.voxel, self.min_fitness, self.up_ref = voxel, min_fitness, up_ref
+    def __init__(self, scene: np.ndarray, voxel: float = 0.01, min_fitness: float = 0.5):
+        self.voxel, self.min_fitness = voxel, min_fitness
         self.T_cam_key = np.eye(4)  # the current camera from the keyframe's
         self.T_key_ref = np.eye(4)
         self._velocity = np.eye(4)
@@ -181,8 +191,7 @@ class SceneOdometry:
             self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
             return self.T_cam_ref
         target = self._cloud(scene)
-        up = (T @ np.linalg.inv(self.T_key_ref))[:3, :3] @ self.up_ref
-        if np.sum(np.abs(np.asarray(target.normals) @ up) < 0.9) < MIN_STRUCTURE:
+        if degenerate(target):
             return self._lose()
         T, fitness = self._register(self._key, target, T)
         good = fitness >= LOST_FITNESS and self._plausible(T)
@@ -219,6 +228,9 @@ class SceneOdometry:
         reg = o3d.pipelines.registration
         if self._anchor_features is None:
             self._anchor_features = self._features(np.asarray(self._anchor.points))
+        target = self._cloud(scene)
+        if degenerate(target):
+            return None
         (src, src_f), (dst, dst_f) = self._anchor_features, self._features(scene)
         d = 1.5 * RELOCALISE_VOXEL
         o3d.utility.random.seed(0)  # the same recording, the same poses
@@ -227,14 +239,14 @@ class SceneOdometry:
                 src, dst, src_f, dst_f, True, d, reg.TransformationEstimationPointToPoint(False), 3,
                 [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
                 reg.RANSACConvergenceCriteria(20000, 0.999))
-        T, fitness = self._register(self._anchor, self._cloud(scene), result.transformation)
+        T, fitness = self._register(self._anchor, target, result.transformation)
         return T if fitness >= self.min_fitness and self._plausible(T @ np.linalg.inv(self.T_key_ref)) else None
 
     def _plausible(self, T: np.ndarray) -> bool:
         """A fit (camera from the keyframe's) that moves the camera farther than a person can in the
         frames since the last good one has slid along the table or locked onto the wrong structure."""
         step = np.asarray(T) @ np.linalg.inv(self.T_cam_key)
-        frames = self.lost + 1
+        frames = min(self.lost + 1, CAMERA_REACH)
         return (np.linalg.norm(step[:3, 3]) < CAMERA_STEP[0] * frames
                 and geo.rotation_angle(step[:3, :3]) < CAMERA_STEP[1] * frames)
 
