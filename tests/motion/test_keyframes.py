@@ -92,6 +92,19 @@ def test_a_held_object_is_let_go_where_the_fingers_open():
     assert [e["event"] for e in gripper_events(d, np.arange(60), width=np.full(60, 0.05))] == ["close"]
 
 
+def test_a_take_that_ends_as_the_fingers_open_ends_with_the_opening():
+    """Two samples of open fingers at the very end (the hand was hidden before them) are too few to
+    confirm a release anywhere else, but the take ends there: it opens; one sample more of the grasp
+    at the end does not."""
+    d, width = _held(40), np.full(40, 0.05)
+    d[0, 20:38] = np.inf  # the hand hidden behind the door it swings
+    width[38:] = 0.09
+    events = gripper_events(d, np.arange(40), width=width)
+    assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (38, "open")]
+    width[39] = 0.05
+    assert [e["event"] for e in gripper_events(d, np.arange(40), width=width)] == ["close"]
+
+
 def test_no_new_grasp_until_the_hand_has_left():
     """Fingers opening next to what they put down do not grasp it again; after leaving, they may."""
     d, width = _held(90), np.full(90, 0.05)

@@ -56,7 +56,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     the pinch already within ``arrived`` of where it closed: the hand had got there.  A hold shorter than
     ``min_hold_frames`` samples was the hand brushing past: no events.  After letting go, the hand
     grasps again only once it has been over ``open_above`` from every object (the opening fingers
-    stay near what they put down, and what it stands on).
+    stay near what they put down, and what it stands on).  A take that ends while the fingers are
+    letting go (fewer than ``open_frames`` samples left) ends with the opening.
     """
     events, holding, run_start, run_len, held_from, let_go = [], None, 0, 0, 0, 0
     armed = True  # after letting go, the next grasp comes only once the hand has left
@@ -95,6 +96,10 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
                 run_len = 0
         else:
             run_len = 0
+    if holding is not None and run_len and run_start - held_from >= config.min_hold_frames:
+        # The take ends as the fingers let go: too few samples are left to confirm it, but no one ends a
+        # demonstration holding on, so what evidence there is decides.
+        events.append({"frame": int(frames[run_start]), "event": "open", "object": holding})
     return events
 
 
