@@ -105,6 +105,16 @@ def test_a_take_that_ends_as_the_fingers_open_ends_with_the_opening():
     assert [e["event"] for e in gripper_events(d, np.arange(40), width=width)] == ["close"]
 
 
+def test_an_event_first_seen_after_missed_frames_is_dated_in_their_middle():
+    """The fingers are seen holding up to frame 20 and open from frame 33 on (frames 21-32 missed):
+    they opened somewhere in between, dated at 27; an event with no missed frames before it keeps its own."""
+    frames = np.concatenate([np.arange(21), np.arange(33, 60)])
+    d, width = _held(len(frames)), np.full(len(frames), 0.05)
+    width[21:] = 0.08
+    events = gripper_events(d, frames, width=width)
+    assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (27, "open")]
+
+
 def test_no_new_grasp_until_the_hand_has_left():
     """Fingers opening next to what they put down do not grasp it again; after leaving, they may."""
     d, width = _held(90), np.full(90, 0.05)

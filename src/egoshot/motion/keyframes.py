@@ -6,7 +6,8 @@ when the distance to an object stays under ``close_below`` for ``close_frames`` 
 only when the hand has left that object for ``open_frames`` samples (its distance over
 ``open_above``, a wider band, or the fingers opened off it; see ``gripper_events``).  Where the
 fingertips are not seen, the distance is infinite and counts for nothing.  Each event is stamped at
-the first sample of its run.
+the first sample of its run (or, where frames were missed just before that sample, in the middle
+of them).
 
 Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), w(t), d(t)] and
 takes t_s = the last change point before each goal frame t_g (here: every gripper event).
@@ -86,21 +87,30 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
                             break
                         run_start -= 1
                     holding, held_from = k, run_start
-                    events.append({"frame": int(frames[run_start]), "event": "close", "object": k})
+                    events.append({"frame": _onset(frames, run_start), "event": "close", "object": k})
                 elif run_start - held_from < config.min_hold_frames:
                     holding = None
                     events.pop()
                 else:
                     holding, armed, let_go = None, False, i
-                    events.append({"frame": int(frames[run_start]), "event": "open", "object": k})
+                    events.append({"frame": _onset(frames, run_start), "event": "open", "object": k})
                 run_len = 0
         else:
             run_len = 0
     if holding is not None and run_len and run_start - held_from >= config.min_hold_frames:
         # The take ends as the fingers let go: too few samples are left to confirm it, but no one ends a
         # demonstration holding on, so what evidence there is decides.
-        events.append({"frame": int(frames[run_start]), "event": "open", "object": holding})
+        events.append({"frame": _onset(frames, run_start), "event": "open", "object": holding})
     return events
+
+
+def _onset(frames: np.ndarray, j: int) -> int:
+    """The frame an event first seen at sample j happened: that sample's, or -- where frames were
+    missed just before it (the hand hidden or the camera lost) -- the middle of those frames, the
+    guess that is off by at most half of them."""
+    if j == 0 or frames[j] - frames[j - 1] <= 1:
+        return int(frames[j])
+    return int((frames[j - 1] + frames[j] + 1) // 2)
 
 
 def closed_status(frames: np.ndarray, events: list[dict]) -> np.ndarray:
