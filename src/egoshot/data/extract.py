@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import time
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -137,18 +138,24 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model: cKDTree
     return max(gaps)
 
 
+@contextmanager
 def _detector(rec: Recording, config: ExtractConfig):
+    """(detect(i, rgb) -> hands, whether it needs the colour frames), closed after the frames."""
     if config.hands == "simulated":
         from egoshot.perception.hands import SimulatedHandDetector
 
         dets = SimulatedHandDetector.from_recording(rec.path, seed=config.seed).detect_all()
-        return lambda i, rgb: [] if dets[i] is None else [dets[i]], False
-    if config.hands == "mediapipe":
+        yield (lambda i, rgb: [] if dets[i] is None else [dets[i]]), False
+    elif config.hands == "mediapipe":
         from egoshot.perception.mediapipe_hands import MediaPipeHandDetector
 
         mp = MediaPipeHandDetector(video=True)
-        return lambda i, rgb: mp.detect(rgb, timestamp_ms=round(1000 * i / rec.fps)), True
-    raise UserError(f"unknown hand detector {config.hands!r}: use mediapipe or simulated")
+        try:
+            yield (lambda i, rgb: mp.detect(rgb, timestamp_ms=round(1000 * i / rec.fps))), True
+        finally:
+            mp.close()  # its graph, left to the interpreter's exit, fails to shut down
+    else:
+        raise UserError(f"unknown hand detector {config.hands!r}: use mediapipe or simulated")
 
 
 def _read_masks(rec: Recording, i: int) -> np.ndarray | None:
@@ -171,7 +178,6 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
     t_start = time.perf_counter()
     rec = Recording(rec_path)
     K = rec.camera.color.K
-    detect, needs_color = _detector(rec, config)
     n = len(rec)
     detections: list = [None] * n
     kp_cam = np.full((n, 21, 3), np.nan)
@@ -181,30 +187,31 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
     state = None
     plane = None
     use_masks = (rec.path / "masks").is_dir()
-    for i in tqdm(range(n), desc="extract", unit="frame", disable=None if progress is None else not progress):
-        hands = detect(i, rec.color(i) if needs_color else None)
-        depth = rec.depth(i)
-        if hands:
-            detections[i] = hands[0]
-            previous = kp_cam[i - 1] if i and np.isfinite(kp_cam[i - 1, 0, 0]) else None
-            kp = lift_hand(hands[0].keypoints, hands[0].shape, depth, K, hands[0].confidence, previous)
-            if kp is not None:
-                kp_cam[i] = kp
-        kp = kp_cam[i] if np.isfinite(kp_cam[i, 0, 0]) else None
-        masks = _read_masks(rec, i) if use_masks else None
-        if state is None:
-            if kp is None:
-                continue
-            plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
-            trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
-            odometry = SceneOdometry(hand_points(_scene(depth, K, config), kp)[1])
-            state = _Tracking(trackers, odometry, plane)
-            T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
-            dist = np.full((len(trackers), n), np.inf)
-        elif not state.step(depth, K, kp, masks, config, i, dist):
-            continue  # the camera's pose is lost in this frame: no object poses
-        for k, tr in enumerate(trackers):
-            T_cam_objs[k, i] = tr.T
+    with _detector(rec, config) as (detect, needs_color):
+        for i in tqdm(range(n), desc="extract", unit="frame", disable=None if progress is None else not progress):
+            hands = detect(i, rec.color(i) if needs_color else None)
+            depth = rec.depth(i)
+            if hands:
+                detections[i] = hands[0]
+                previous = kp_cam[i - 1] if i and np.isfinite(kp_cam[i - 1, 0, 0]) else None
+                kp = lift_hand(hands[0].keypoints, hands[0].shape, depth, K, hands[0].confidence, previous)
+                if kp is not None:
+                    kp_cam[i] = kp
+            kp = kp_cam[i] if np.isfinite(kp_cam[i, 0, 0]) else None
+            masks = _read_masks(rec, i) if use_masks else None
+            if state is None:
+                if kp is None:
+                    continue
+                plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
+                trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
+                odometry = SceneOdometry(hand_points(_scene(depth, K, config), kp)[1])
+                state = _Tracking(trackers, odometry, plane)
+                T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
+                dist = np.full((len(trackers), n), np.inf)
+            elif not state.step(depth, K, kp, masks, config, i, dist):
+                continue  # the camera's pose is lost in this frame: no object poses
+            for k, tr in enumerate(trackers):
+                T_cam_objs[k, i] = tr.T
     elapsed = time.perf_counter() - t_start
     return _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist, plane, elapsed)
 
