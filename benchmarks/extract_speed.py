@@ -12,6 +12,7 @@ Run: .venv/bin/python benchmarks/extract_speed.py [--task scale-grape] [--seed 0
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import tempfile
@@ -52,7 +53,7 @@ def main() -> None:
             mp_time[0] += time.perf_counter() - t
             return [] if simulated[i] is None else [simulated[i]]
 
-        ex._detector = lambda rec_, config_: (detect_with_mediapipe, True)
+        ex._detector = lambda rec_, config_: contextlib.nullcontext((detect_with_mediapipe, True))
         t0 = time.perf_counter()
         ex.extract(rec, config, progress=False)
         fps_mediapipe = n / (time.perf_counter() - t0)
