@@ -4,8 +4,8 @@ The steps (core paper sec. 4.1; interaction-centric paper sec. III-A..C):
 
 1. Hands: a detector per frame (MediaPipe or the simulated one); frames whose hand label differs
    from the demo's hand (a left/right switch) are dropped; each kept hand is placed in 3D from its
-   keypoints, its metric shape and the depth (``lift_hand``); the gripper pose comes from the thumb
-   and index tips.
+   keypoints, its metric shape and the depth (``lift_hand``), unless its depth and its size in the
+   image disagree (``apparent_scale``); the gripper pose comes from the thumb and index tips.
 2. Objects: at the first frame with a hand, the table plane is fitted and what stands on it is
    clustered (or the recording's masks/ give the objects); the cluster that holds the hand is the
    hand.  The camera's motion comes from the static scene (robust ICP against keyframes); objects
@@ -40,7 +40,7 @@ from egoshot.motion.gripper import INDEX_TIP, THUMB_TIP, gripper_from_hand
 from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, closed_status, gripper_events,
                                       interaction_segments)
 from egoshot.motion.trajectory import directional_actions, smooth_poses, smooth_series
-from egoshot.perception.lifting import lift_hand
+from egoshot.perception.lifting import apparent_scale, lift_hand
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
 from egoshot.perception.tracking import MAX_STEP, RELEASE_STEP, ObjectTracker, SceneOdometry, object_frame, settle
 from egoshot.recording.reader import Recording
@@ -59,6 +59,8 @@ REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fin
 TAKEN_SHARE, TAKEN_WITHIN = 0.6, 30  # an object this much seen through within 30 frames of a reach is taken
 STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
 GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
+SCALE_BAND = 1.25  # a lifted hand projecting this much larger or smaller than it was detected, against the
+# take's median (the detector's metric shape is an average hand, not this one), was put on the wrong surface
 BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
 
@@ -187,6 +189,7 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
     state = None
     plane = None
     use_masks = (rec.path / "masks").is_dir()
+    scales: list[float] = []  # every lifted hand's apparent_scale so far
     with _detector(rec, config) as (detect, needs_color):
         for i in tqdm(range(n), desc="extract", unit="frame", disable=None if progress is None else not progress):
             hands = detect(i, rec.color(i) if needs_color else None)
@@ -196,7 +199,9 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                 previous = kp_cam[i - 1] if i and np.isfinite(kp_cam[i - 1, 0, 0]) else None
                 kp = lift_hand(hands[0].keypoints, hands[0].shape, depth, K, hands[0].confidence, previous)
                 if kp is not None:
-                    kp_cam[i] = kp
+                    scales.append(apparent_scale(kp, hands[0].keypoints, K))
+                    if abs(np.log(scales[-1] / np.median(scales))) < np.log(SCALE_BAND):
+                        kp_cam[i] = kp  # else its depth and its size in the image disagree: not placed
             kp = kp_cam[i] if np.isfinite(kp_cam[i, 0, 0]) else None
             masks = _read_masks(rec, i) if use_masks else None
             if state is None:

@@ -84,3 +84,17 @@ def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np
     fits = [least_squares(residuals, np.concatenate([np.zeros(3), t0]), loss="cauchy", f_scale=1.0) for t0 in starts]
     best = min(fits, key=lambda sol: sol.cost)
     return Rotation.from_rotvec(best.x[:3]).apply(shape) + best.x[3:]
+
+
+def apparent_scale(kp: np.ndarray, uv: np.ndarray, K: np.ndarray) -> float:
+    """How much larger the lifted hand ``kp`` (21, 3, camera frame) projects than the detector saw it
+    (``uv``, pixels), in RMS spread about its centre: near 1 where its depth agrees with its size in
+    the image.  A hand whose depth came from something in front of it (an object or a forearm nearer
+    the camera, most of the hand hidden) projects far larger."""
+    z = np.maximum(kp[:, 2], 1e-3)
+    proj = np.stack([kp[:, 0] / z * K[0, 0] + K[0, 2], kp[:, 1] / z * K[1, 1] + K[1, 2]], axis=1)
+
+    def spread(p):
+        return float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))
+
+    return spread(proj) / max(spread(np.asarray(uv, float)), 1e-9)
