@@ -94,13 +94,13 @@ def test_a_forearm_covering_most_of_the_hand_does_not_pull_it_forward():
 
 
 def test_a_hand_placed_on_a_nearer_surface_looks_too_big_for_its_depth():
-    """apparent_scale tells extraction which lifts to drop: ~1 where the hand is, far over SCALE_BAND
-    where the depth of the forearm in front pulled it 30 cm nearer."""
+    """apparent_scale tells extraction which lifts to drop: ~1 where the hand is, far over SCALE_BAND's
+    top where the depth of the forearm in front pulled it 30 cm nearer."""
     from egoshot.data.extract import SCALE_BAND
     from egoshot.perception.lifting import apparent_scale, lift_hand
 
     uv, shape, depth, K, truth = _hand_behind_a_forearm(hidden=15)
     assert apparent_scale(truth, uv, K) == pytest.approx(1.0)
-    assert apparent_scale(lift_hand(uv, shape, depth, K), uv, K) > SCALE_BAND
+    assert apparent_scale(lift_hand(uv, shape, depth, K), uv, K) > SCALE_BAND[1]
     tracked = lift_hand(uv, shape, depth, K, previous=truth)
-    assert abs(np.log(apparent_scale(tracked, uv, K))) < np.log(SCALE_BAND) / 4
+    assert abs(np.log(apparent_scale(tracked, uv, K))) < np.log(SCALE_BAND[1]) / 4
