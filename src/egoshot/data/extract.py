@@ -62,7 +62,7 @@ GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold o
 SCALE_BAND = (0.65, 1.25)  # a lifted hand projecting outside this share of its detected size (against the
 # take's median: the detector's metric shape is an average hand, not this one) was put on the wrong surface:
 # mostly one in front of it; a depth from behind the hand is rarer (measured on synthetic takes: 0.7-1.2 fine).
-# The median is the take's from its 10th lifted hand on; before, every hand is kept.
+SCALE_FROM = 10  # the take's median is judged from its 10th lifted hand on; before, every hand is kept
 BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
 
@@ -202,7 +202,7 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                 kp = lift_hand(hands[0].keypoints, hands[0].shape, depth, K, hands[0].confidence, previous)
                 if kp is not None:
                     scales.append(apparent_scale(kp, hands[0].keypoints, K))
-                    if len(scales) < 10 or SCALE_BAND[0] < scales[-1] / np.median(scales) < SCALE_BAND[1]:
+                    if len(scales) < SCALE_FROM or SCALE_BAND[0] < scales[-1] / np.median(scales) < SCALE_BAND[1]:
                         kp_cam[i] = kp  # else its depth and its size in the image disagree: not placed
             kp = kp_cam[i] if np.isfinite(kp_cam[i, 0, 0]) else None
             masks = _read_masks(rec, i) if use_masks else None

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from egoshot.geometry import project
+
 # A keypoint is a joint centre inside the hand; the depth camera sees the skin in front of it: about
 # a finger's radius for finger joints, half the palm's thickness for the wrist and the knuckles.
 PALM = (0, 1, 5, 9, 13, 17)
@@ -91,8 +93,7 @@ def apparent_scale(kp: np.ndarray, uv: np.ndarray, K: np.ndarray) -> float:
     (``uv``, pixels), in RMS spread about its centre: near 1 where its depth agrees with its size in
     the image.  A hand whose depth came from something in front of it (an object or a forearm nearer
     the camera, most of the hand hidden) projects far larger."""
-    z = np.maximum(kp[:, 2], 1e-3)
-    proj = np.stack([kp[:, 0] / z * K[0, 0] + K[0, 2], kp[:, 1] / z * K[1, 1] + K[1, 2]], axis=1)
+    proj = project(kp, np.eye(4), K)[0]  # kp is in the camera frame
 
     def spread(p):
         return float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))
