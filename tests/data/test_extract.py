@@ -138,3 +138,4 @@ def test_model_points_the_camera_sees_through_are_gone():
     model = np.array([[-0.05, 0.0, 0.8], [0.05, 0.0, 0.8], [5.0, 0.0, 0.8]])  # left, right, out of view
     gone, in_view = seen_through(model, depth, K)
     assert gone.tolist() == [False, True, False] and in_view.tolist() == [True, True, False]
+

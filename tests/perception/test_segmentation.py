@@ -198,3 +198,22 @@ def test_views_that_let_the_camera_slide_are_degenerate(view, expected):
              "workspace": _workspace(rng)}[view]
     odo = SceneOdometry(_workspace(rng))
     assert degenerate(odo._cloud(scene)) is expected
+
+
+def test_forget_drops_points_in_the_first_frames_coordinates_from_the_keyframe_too():
+    from egoshot.perception.tracking import SceneOdometry
+
+    rng = np.random.default_rng(0)
+    scene = _workspace(rng)
+    odo = SceneOdometry(scene)
+    T_move = geo.make_T(Rotation.from_rotvec(np.radians(3) * N).as_matrix(), 0.01 * E1)
+    odo.T_key_ref = T_move  # as if the keyframe were taken 1 cm and 3 degrees from the first
+    odo._key = odo._cloud(geo.transform_points(T_move, scene))
+    centre = C0 + 0.12 * E1 - 0.08 * E2  # the tall box
+    odo.forget(centre, 0.1)
+    assert np.linalg.norm(np.asarray(odo._anchor.points) - centre, axis=1).min() >= 0.1
+    key_in_ref = geo.transform_points(np.linalg.inv(T_move), np.asarray(odo._key.points))
+    assert np.linalg.norm(key_in_ref - centre, axis=1).min() >= 0.1
+    assert len(odo._anchor.points) > 0.5 * len(odo._cloud(scene).points)
+
+

@@ -8,9 +8,10 @@ The steps (core paper sec. 4.1; interaction-centric paper sec. III-A..C):
    image disagree (``apparent_scale``); the gripper pose comes from the thumb and index tips.
 2. Objects: at the first frame with a hand, the table plane is fitted and what stands on it is
    clustered (or the recording's masks/ give the objects); the cluster that holds the hand is the
-   hand.  The camera's motion comes from the static scene (robust ICP against keyframes); objects
-   stay put in that world unless a portable one is held (then it moves with the hand), and get small
-   ICP corrections where the hand is away from them.
+   hand.  The camera's motion comes from the static scene (robust ICP against keyframes), without
+   the hand, without what the hand moves, and without the places that what it moved has left;
+   objects stay put in that world unless a portable one is held (then it moves with the hand), and
+   get small ICP corrections where the hand is away from them.
 3. Object-relative motion: T_obj_gripper = T_cam_obj^-1 T_cam_gripper per frame, so the camera's
    motion cancels; it is smoothed without lag (centred filters, never across an event).
 4. Keyframes where the observed surface of the thumb and index tips comes within 5 mm of an
@@ -276,6 +277,11 @@ class _Tracking:
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
 
+    def _take(self, k: int, T_gripper_obj: np.ndarray) -> None:
+        """Object k moves with the hand from now on, and where it stood is no longer static scene."""
+        self.held[k] = T_gripper_obj
+        self.odometry.forget(self.T_ref_obj[k][:3, 3], self.trackers[k].radius + 0.02)
+
     def step(self, depth, K, kp, masks, config, i, dist) -> bool:
         """Frame i; False if the camera's pose cannot be found in it."""
         scene = _scene(depth, K, config)
@@ -291,6 +297,9 @@ class _Tracking:
         T_cam_ref = self.odometry.update(rest[static])
         if T_cam_ref is None:
             return False
+        if kp is not None and any(p is not None for p in self.part):  # nor is it, from now on, where it was
+            pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0)
+            self.odometry.forget(geo.transform_points(np.linalg.inv(T_cam_ref), pinch[None])[0], MOVING_PART)
         for k, tr in enumerate(self.trackers):
             if self.held[k] is not None and T_grip is not None:
                 self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_grip @ self.held[k]
@@ -311,7 +320,8 @@ class _Tracking:
             gone, in_view = seen_through(model, depth, K)
             if self.held[k] is None and self.reached[k] is not None and i - self.reached[k][1] <= TAKEN_WITHIN:
                 if in_view.sum() >= 30 and gone.sum() > TAKEN_SHARE * in_view.sum():  # taken away, unseen
-                    arrived, left, self.held[k] = self.reached[k]
+                    arrived, left, T_gripper_obj = self.reached[k]
+                    self._take(k, T_gripper_obj)
                     dist[k, arrived:left + 1] = 0.0  # the fingers were on it while the pinch stayed, hidden
                     self.reached[k] = None
             if self.held[k] is None:  # a held model moves with the hand's noisy pose: nothing to see through
@@ -345,7 +355,7 @@ class _Tracking:
             grips = k == nearest and dist[k, i] < config.hold_distance and not any(
                 self.held[j] is not None or self.part[j] is not None for j in range(len(self.trackers)) if j != k)
             if grips and tr.portable and self.held[k] is None:
-                self.held[k] = np.linalg.inv(T_grip) @ tr.T
+                self._take(k, np.linalg.inv(T_grip) @ tr.T)
             elif grips and not tr.portable and self.part[k] is None:
                 model = tr.points_cam()
                 patch = model[np.linalg.norm(model - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) < GRIPPED_PART]

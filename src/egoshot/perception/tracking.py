@@ -161,6 +161,21 @@ class SceneOdometry:
     def T_cam_ref(self) -> np.ndarray:
         return self.T_cam_key @ self.T_key_ref
 
+    def forget(self, centre_ref: np.ndarray, radius: float) -> None:
+        """Drop the first frame's and the keyframe's points within ``radius`` of ``centre_ref`` (first
+        camera's frame): what stood there has moved (a drawer pulled out, an object carried away), and
+        matching its old place to a later frame would pull the camera off by as much as it moved."""
+        def without(cloud, T):
+            points = np.asarray(cloud.points)
+            keep = np.linalg.norm(points - (T[:3, :3] @ centre_ref + T[:3, 3]), axis=1) >= radius
+            return cloud if keep.all() else cloud.select_by_index(np.flatnonzero(keep))
+
+        relocalised = self._key is self._anchor  # the keyframe is the first frame's scene
+        anchor = without(self._anchor, np.eye(4))
+        if anchor is not self._anchor:
+            self._anchor, self._anchor_features = anchor, None
+        self._key = self._anchor if relocalised else without(self._key, self.T_key_ref)
+
     def _register(self, key, target, T):
         import open3d as o3d
 
