@@ -139,3 +139,27 @@ def test_model_points_the_camera_sees_through_are_gone():
     gone, in_view = seen_through(model, depth, K)
     assert gone.tolist() == [False, True, False] and in_view.tolist() == [True, True, False]
 
+
+def test_the_hand_and_forearm_the_image_shows_are_not_static_scene():
+    """Points the camera sees on the detected hand (its palm, between its knuckles) or on the forearm
+    behind its wrist (up to three palm lengths) are the hand's whatever their depth; points two palm
+    lengths beside the hand, beyond the fingertips or farther behind the wrist are the scene's."""
+    from egoshot.data.extract import outside_hand_image
+
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    wrist = np.array([320.0, 300.0])
+    base_x = np.array([-30.0, -10.0, 10.0, 30.0])  # index .. little knuckles, 80 px above the wrist
+    kp = [wrist]
+    for f in range(5):
+        x = 45.0 if f == 0 else base_x[f - 1]
+        kp += [wrist + [x, -40.0 - 40.0 * (f > 0) - 22 * j] for j in range(4)]
+    kp = np.array(kp)  # palm length: 1.6 x the knuckles' span, 96 px
+
+    def point(u, v, z=0.6):
+        return np.array([(u - 320) / 500 * z, (v - 240) / 500 * z, z])
+
+    hand = [point(320, 270), point(300, 215), point(320, 420, 1.2), point(320, 479, 0.3)]  # palm, knuckle, arm
+    # beside, beside, beyond the fingertips, and behind the wrist past the forearm (below the picture)
+    scene = [point(150, 250), point(490, 250), point(320, 20), point(320, 620)]
+    out = outside_hand_image(np.array(hand + scene), kp, K)
+    assert out.tolist() == [False] * len(hand) + [True] * len(scene)

@@ -9,9 +9,10 @@ The steps (core paper sec. 4.1; interaction-centric paper sec. III-A..C):
 2. Objects: at the first frame with a hand, the table plane is fitted and what stands on it is
    clustered (or the recording's masks/ give the objects); the cluster that holds the hand is the
    hand.  The camera's motion comes from the static scene (robust ICP against keyframes), without
-   the hand, without what the hand moves, and without the places that what it moved has left;
-   objects stay put in that world unless a portable one is held (then it moves with the hand), and
-   get small ICP corrections where the hand is away from them.
+   the hand (its lifted bones, and its region in the image, forearm included), without what the
+   hand moves, and without the places that what it moved has left; objects stay put in that world
+   unless a portable one is held (then it moves with the hand), and get small ICP corrections where
+   the hand is away from them.
 3. Object-relative motion: T_obj_gripper = T_cam_obj^-1 T_cam_gripper per frame, so the camera's
    motion cancels; it is smoothed without lag (centred filters, never across an event).
 4. Keyframes where the observed surface of the thumb and index tips comes within 5 mm of an
@@ -64,6 +65,9 @@ SCALE_BAND = (0.65, 1.25)  # a lifted hand projecting outside this share of its 
 # take's median: the detector's metric shape is an average hand, not this one) was put on the wrong surface:
 # mostly one in front of it; a depth from behind the hand is rarer (measured on synthetic takes: 0.7-1.2 fine).
 SCALE_FROM = 10  # the take's median is judged from its 10th lifted hand on; before, every hand is kept
+HAND_IMAGE = (0.25, 0.4, 3.0)  # the hand's region in the image, in palm lengths (wrist to middle knuckle,
+# in pixels): its bones dilated by 0.25, and its forearm a band 0.4 each side of its axis, 3 long (a forearm
+# is about 2.7 palms; the band follows the palm's foreshortening)
 BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
 
@@ -103,6 +107,24 @@ def hand_points(points: np.ndarray, kp: np.ndarray | None) -> tuple[np.ndarray, 
     back /= max(np.linalg.norm(back), 1e-9)
     arm = _segment_distance(points, kp[0], kp[0] + FOREARM[0] * back)[:, 0] < FOREARM[1]
     return points[hand], points[~hand & ~arm]
+
+
+def outside_hand_image(points: np.ndarray, keypoints_px: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Which camera-frame points lie outside the hand and its forearm as the image shows them: the
+    detected keypoints' bones and palm, dilated, and a band from the wrist away from the fingers
+    (sizes: HAND_IMAGE).  It needs no depth: the hand of a frame whose lift failed or was dropped, and
+    the fringe a noisy lift leaves, are kept out of the static scene all the same."""
+    px = np.asarray(keypoints_px, float)
+    uv = geo.project(points, np.eye(4), K)[0]
+    palm = max(np.linalg.norm(px[0] - px[9]), 1.6 * np.linalg.norm(px[5] - px[17]), 1.0)
+    out = np.ones(len(points), bool)
+    r = HAND_IMAGE[0] * palm
+    box = np.all((uv > px.min(axis=0) - r) & (uv < px.max(axis=0) + r), axis=1)
+    bones = np.array(BONES + ((0, 9), (0, 13), (1, 5)))  # and across the palm
+    out[box] = _segment_distance(uv[box], px[bones[:, 0]], px[bones[:, 1]]).min(axis=1) > r
+    away = (px[0] - px[9]) / max(np.linalg.norm(px[0] - px[9]), 1e-9)
+    arm = _segment_distance(uv, px[0], px[0] + HAND_IMAGE[2] * palm * away)[:, 0] < HAND_IMAGE[1] * palm
+    return out & ~arm
 
 
 def seen_through(model_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -212,11 +234,12 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                     continue
                 plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
                 trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
-                odometry = SceneOdometry(hand_points(_scene(depth, K, config), kp)[1])
+                rest = hand_points(_scene(depth, K, config), kp)[1]
+                odometry = SceneOdometry(rest[outside_hand_image(rest, hands[0].keypoints, K)])
                 state = _Tracking(trackers, odometry, plane)
                 T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
                 dist = np.full((len(trackers), n), np.inf)
-            elif not state.step(depth, K, kp, masks, config, i, dist):
+            elif not state.step(depth, K, kp, hands[0].keypoints if hands else None, masks, config, i, dist):
                 continue  # the camera's pose is lost in this frame: no object poses
             for k, tr in enumerate(trackers):
                 T_cam_objs[k, i] = tr.T
@@ -282,12 +305,14 @@ class _Tracking:
         self.held[k] = T_gripper_obj
         self.odometry.forget(self.T_ref_obj[k][:3, 3], self.trackers[k].radius + 0.02)
 
-    def step(self, depth, K, kp, masks, config, i, dist) -> bool:
-        """Frame i; False if the camera's pose cannot be found in it."""
+    def step(self, depth, K, kp, kp_px, masks, config, i, dist) -> bool:
+        """Frame i (kp: the lifted hand, kp_px: the detected one); False if the camera's pose cannot be
+        found in it."""
         scene = _scene(depth, K, config)
         hand, rest = hand_points(scene, kp)
         T_grip = gripper_from_hand(kp)[0] if kp is not None else None
-        static = np.ones(len(rest), bool)  # what moves with the hand is not the static scene:
+        # What moves with the hand is not the static scene: the hand as the image shows it,
+        static = np.ones(len(rest), bool) if kp_px is None else outside_hand_image(rest, kp_px, K)
         if kp is not None and any(p is not None for p in self.part):  # what the fingers pull or lift,
             static &= np.linalg.norm(rest - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) > MOVING_PART
         for k, tr in enumerate(self.trackers):  # and what they carry (about where it was, if the hand is unseen)
