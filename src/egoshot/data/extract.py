@@ -56,6 +56,7 @@ HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or 
 FOREARM = (0.30, 0.05)  # m: length and radius of the forearm behind the wrist, removed like the hand
 MOVING_PART = 0.15  # m: while the fingers hold a fixed object, the scene this near them may move with them
 CARRIED = 0.08  # m: a carried object is within this of where it was a frame ago, when the hand is not seen
+CARRIED_MARGIN = 0.02  # m: ...and within this of its bounding sphere where the hand holding it is seen
 SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no longer there
 REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fingers on it, maybe hidden)
 TAKEN_SHARE, TAKEN_WITHIN = 0.6, 30  # an object this much seen through within 30 frames of a reach is taken
@@ -116,13 +117,14 @@ def outside_hand_image(points: np.ndarray, keypoints_px: np.ndarray, K: np.ndarr
     the fringe a noisy lift leaves, are kept out of the static scene all the same."""
     px = np.asarray(keypoints_px, float)
     uv = geo.project(points, np.eye(4), K)[0]
-    palm = max(np.linalg.norm(px[0] - px[9]), 1.6 * np.linalg.norm(px[5] - px[17]), 1.0)
+    back = px[0] - px[9]  # from the middle knuckle to the wrist, and on along the forearm
+    palm = max(np.linalg.norm(back), 1.6 * np.linalg.norm(px[5] - px[17]), 1.0)
     out = np.ones(len(points), bool)
     r = HAND_IMAGE[0] * palm
     box = np.all((uv > px.min(axis=0) - r) & (uv < px.max(axis=0) + r), axis=1)
     bones = np.array(BONES + ((0, 9), (0, 13), (1, 5)))  # and across the palm
     out[box] = _segment_distance(uv[box], px[bones[:, 0]], px[bones[:, 1]]).min(axis=1) > r
-    away = (px[0] - px[9]) / max(np.linalg.norm(px[0] - px[9]), 1e-9)
+    away = back / max(np.linalg.norm(back), 1e-9)
     arm = _segment_distance(uv, px[0], px[0] + HAND_IMAGE[2] * palm * away)[:, 0] < HAND_IMAGE[1] * palm
     return out & ~arm
 
@@ -303,7 +305,7 @@ class _Tracking:
     def _take(self, k: int, T_gripper_obj: np.ndarray) -> None:
         """Object k moves with the hand from now on, and where it stood is no longer static scene."""
         self.held[k] = T_gripper_obj
-        self.odometry.forget(self.T_ref_obj[k][:3, 3], self.trackers[k].radius + 0.02)
+        self.odometry.forget(self.T_ref_obj[k][:3, 3], self.trackers[k].radius + CARRIED_MARGIN)
 
     def step(self, depth, K, kp, kp_px, masks, config, i, dist) -> bool:
         """Frame i (kp: the lifted hand, kp_px: the detected one); False if the camera's pose cannot be
@@ -311,19 +313,20 @@ class _Tracking:
         scene = _scene(depth, K, config)
         hand, rest = hand_points(scene, kp)
         T_grip = gripper_from_hand(kp)[0] if kp is not None else None
+        pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0) if kp is not None else None
+        pulling = pinch is not None and any(p is not None for p in self.part)
         # What moves with the hand is not the static scene: the hand as the image shows it,
         static = np.ones(len(rest), bool) if kp_px is None else outside_hand_image(rest, kp_px, K)
-        if kp is not None and any(p is not None for p in self.part):  # what the fingers pull or lift,
-            static &= np.linalg.norm(rest - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) > MOVING_PART
+        if pulling:  # what the fingers pull or lift,
+            static &= np.linalg.norm(rest - pinch, axis=1) > MOVING_PART
         for k, tr in enumerate(self.trackers):  # and what they carry (about where it was, if the hand is unseen)
             if self.held[k] is not None:
-                T = tr.T if T_grip is None else T_grip @ self.held[k]
-                static &= np.linalg.norm(rest - T[:3, 3], axis=1) > tr.radius + (CARRIED if T_grip is None else 0.02)
+                T, margin = (tr.T, CARRIED) if T_grip is None else (T_grip @ self.held[k], CARRIED_MARGIN)
+                static &= np.linalg.norm(rest - T[:3, 3], axis=1) > tr.radius + margin
         T_cam_ref = self.odometry.update(rest[static])
         if T_cam_ref is None:
             return False
-        if kp is not None and any(p is not None for p in self.part):  # nor is it, from now on, where it was
-            pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0)
+        if pulling:  # nor is it, from now on, where it was
             self.odometry.forget(geo.transform_points(np.linalg.inv(T_cam_ref), pinch[None])[0], MOVING_PART)
         for k, tr in enumerate(self.trackers):
             if self.held[k] is not None and T_grip is not None:
@@ -383,7 +386,7 @@ class _Tracking:
                 self._take(k, np.linalg.inv(T_grip) @ tr.T)
             elif grips and not tr.portable and self.part[k] is None:
                 model = tr.points_cam()
-                patch = model[np.linalg.norm(model - kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0), axis=1) < GRIPPED_PART]
+                patch = model[np.linalg.norm(model - pinch, axis=1) < GRIPPED_PART]
                 self.part[k] = geo.transform_points(np.linalg.inv(T_grip), patch)
             elif self.apart[k] >= ev.open_frames:
                 if self.held[k] is not None:

@@ -167,7 +167,7 @@ class SceneOdometry:
         matching its old place to a later frame would pull the camera off by as much as it moved."""
         def without(cloud, T):
             points = np.asarray(cloud.points)
-            keep = np.linalg.norm(points - (T[:3, :3] @ centre_ref + T[:3, 3]), axis=1) >= radius
+            keep = np.linalg.norm(points - geo.transform_points(T, centre_ref[None]), axis=1) >= radius
             return cloud if keep.all() else cloud.select_by_index(np.flatnonzero(keep))
 
         relocalised = self._key is self._anchor  # the keyframe is the first frame's scene
