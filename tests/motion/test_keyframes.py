@@ -76,6 +76,16 @@ def test_interaction_segments_start_at_the_last_change_point_before_the_goal():
     assert found == [(10, 20, "close"), (30, 50, "open"), (100, 120, "close")]
 
 
+def test_a_change_point_just_before_the_goal_is_the_goals_own():
+    """PELT puts the goal's own change (the gap opening) a frame or two before it: that starts no
+    segment, so the start does not flip by the whole interaction as the change moves by a frame."""
+    events = [{"frame": 50, "event": "open"}]
+    for cp in (48, 49):
+        assert interaction_segments(events, np.array([20, cp]), first_frame=0)[0]["start"] == 20
+    assert interaction_segments(events, np.array([20, 47]), first_frame=0)[0]["start"] == 47
+    assert interaction_segments(events, np.array([20, 49]), 0, goal_margin=0)[0]["start"] == 49
+
+
 def _held(m=60, close_at=10):
     """One object held from ``close_at``: it moves with the hand, so its distance stays small."""
     d = np.full((1, m), 0.1)
@@ -128,6 +138,17 @@ def test_no_new_grasp_until_the_hand_has_left():
     assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (30, "open"), (65, "close")]
 
 
+def test_unseen_fingertips_have_not_left():
+    """A frame where the fingertips are not seen (infinite distance) is no evidence the hand left:
+    the fingers still next to what they put down do not grasp it again after it."""
+    d, width = _held(60), np.full(60, 0.05)
+    width[30:] = 0.07
+    d[0, 30:] = 0.002  # the opened fingers stay at the put-down object
+    d[0, 40] = np.inf  # a frame without the fingertips
+    events = gripper_events(d, np.arange(60), width=width)
+    assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (30, "open")]
+
+
 def test_a_hidden_close_is_dated_back_to_where_the_pinch_arrived():
     """Fingertips hidden on arrival (infinite distance): the close goes back to the pinch's arrival."""
     m = 40
@@ -139,6 +160,40 @@ def test_a_hidden_close_is_dated_back_to_where_the_pinch_arrived():
     events = gripper_events(d, np.arange(m), pinch=pinch)
     assert events[0]["frame"] == 14 and events[0]["event"] == "close"
     assert gripper_events(d, np.arange(m))[0]["frame"] == 20  # without the pinch: where it is seen
+
+
+def test_a_noisy_contact_is_dated_back_to_the_pinchs_arrival():
+    """A contact's gap reads 0-20 mm (the fingertips' noise): two samples under 5 mm in a row come
+    late, and the close goes back over the noisy ones, as long as the pinch was already there --
+    but not over a sample that saw the hand apart (over the 25 mm band)."""
+    m = 50
+    d = np.full((1, m), 0.1)
+    d[0, 12:30] = [0.002, 0.008, 0.012, 0.003, 0.015, 0.007, 0.004, 0.011, 0.006, 0.009, 0.002, 0.016,
+                   0.013, 0.007, 0.003, 0.010, 0.006, 0.012]
+    d[0, 30:] = 0.002  # first two in a row under 5 mm: samples 30, 31
+    pinch = np.zeros((1, m, 3))
+    pinch[0, :12, 0] = np.linspace(0.2, 0.005, 12)  # arriving, then at the grasp from sample 12
+    width = np.full(m, 0.09)
+    width[12:] = 0.04  # the fingers close on arrival
+    events = gripper_events(d, np.arange(m), width=width, pinch=pinch)
+    assert [(e["frame"], e["event"]) for e in events] == [(12, "close")]
+    d[0, 20] = 0.04  # seen apart on the way: the close is no earlier than after it
+    assert gripper_events(d, np.arange(m), width=width, pinch=pinch)[0]["frame"] == 21
+
+
+def test_the_grasp_width_is_measured_where_the_close_was_confirmed():
+    """A close dated back to where the fingers were still open: their later, closed width is not
+    the fingers opening (it is narrower), and their opening is judged against the closed width."""
+    m = 60
+    d = np.full((1, m), 0.1)
+    d[0, 10:20] = np.inf  # hidden on arrival, the fingers still wide
+    d[0, 20:] = 0.002
+    pinch = np.zeros((1, m, 3))
+    width = np.full(m, 0.09)
+    width[20:] = 0.04
+    width[45:] = 0.065  # they open by 25 mm: 12.5 mm off each side
+    events = gripper_events(d, np.arange(m), width=width, pinch=pinch)
+    assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (45, "open")]
 
 
 def test_a_brush_past_is_no_grasp():

@@ -440,7 +440,7 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     signals = np.column_stack([np.linalg.norm(actions[:, :3], axis=1), np.linalg.norm(actions[:, 3:6], axis=1),
                                _tip_distance(T_obj_grip, width, trackers, order, T_cam_objs, frames)])
     cps = frames[change_points(signals, config.segments)]
-    segments = interaction_segments(events, cps, int(frames[0]))
+    segments = interaction_segments(events, cps, int(frames[0]), config.segments.goal_margin)
 
     inv_main = np.linalg.inv(T_cam_obj)
     others = {trackers[k].name: inv_main @ T_cam_objs[k] for k in order[1:]}

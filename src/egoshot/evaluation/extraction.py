@@ -105,7 +105,8 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
     true_dist = np.minimum(contact_gaps(truth)[1][:, f].min(axis=0), FAR)
     act = directional_actions(G_true, f, demo.fps, np.zeros(len(f)))
     signals = np.column_stack([np.linalg.norm(act[:, :3], axis=1), np.linalg.norm(act[:, 3:6], axis=1), true_dist])
-    true_segments = interaction_segments(truth_events, f[change_points(signals, seg_config)], int(f[0]))
+    true_segments = interaction_segments(truth_events, f[change_points(signals, seg_config)], int(f[0]),
+                                         seg_config.goal_margin)
     seg_err = [abs(a["start"] - b["start"]) for a, b in zip(demo.segments, true_segments)] if kinds else []
 
     return {

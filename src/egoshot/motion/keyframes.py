@@ -10,7 +10,11 @@ the first sample of its run (or, where frames were missed just before that sampl
 of them).
 
 Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), w(t), d(t)] and
-takes t_s = the last change point before each goal frame t_g (here: every gripper event).
+takes t_s = the last change point before each goal frame t_g (here: every gripper event).  The goal
+makes its own change -- the hand stops at contact, the gap opens at release -- which PELT places a
+frame or two either side of the event; one just before it would start a segment of one or two
+frames and flip the real start by the whole interaction as noise moves it by a frame.  So a change
+point counts as a segment's start only ``goal_margin`` frames or more before its goal.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ class SegmentConfig:
     penalty: float = 3.0  # PELT penalty per signal, in those units squared (larger = fewer changes)
     min_size: int = 8  # samples between change points
     model: str = "l2"
+    goal_margin: int = 3  # frames: a change point nearer before a goal than this is the goal's own
 
 
 def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfig = EventConfig(),
@@ -49,29 +54,32 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
 
     A held object moves with the hand, so its measured distance says little about letting go; the
     fingers' opening does: with the pinch ``width`` (M,), each fingertip is (w - w_grasp) / 2 off
-    the surface it held, w_grasp the median width over the first ``open_frames`` samples held.
+    the surface it held, w_grasp the median width over the first ``open_frames`` samples from the
+    one that confirmed the close (the fingers have closed there; a close dated back may not have).
     The gripper opens where the distance stays over ``open_above``, or that fingertip gap over
     ``release_gap``, for ``open_frames`` samples, at the first of them.  Fingers closing on an object
     are often hidden (behind it, or behind the hand): given the ``pinch`` point in each object's frame
-    (K, M, 3), a close is dated back over the samples before it where the fingertips were unseen and
-    the pinch already within ``arrived`` of where it closed: the hand had got there.  A hold shorter than
+    (K, M, 3), a close is dated back over the samples before it where the pinch was already within
+    ``arrived`` of where it closed and the fingertips unseen or within the hysteresis band
+    (``open_above``: a contact's gap reads that noisy): the hand had got there.  A hold shorter than
     ``min_hold_frames`` samples was the hand brushing past: no events.  After letting go, the hand
-    grasps again only once it has been over ``open_above`` from every object (the opening fingers
-    stay near what they put down, and what it stands on).  A take that ends while the fingers are
+    grasps again only once it has been seen over ``open_above`` from every object (the opening
+    fingers stay near what they put down, and what it stands on).  A take that ends while the fingers are
     letting go (fewer than ``open_frames`` samples left) ends with the opening.
     """
-    events, holding, run_start, run_len, held_from, let_go = [], None, 0, 0, 0, 0
+    events, holding, run_start, run_len, held_from, let_go, gripped = [], None, 0, 0, 0, 0, 0
     armed = True  # after letting go, the next grasp comes only once the hand has left
     for i in range(distances.shape[1]):
-        armed |= bool(np.all(distances[:, i] > config.open_above))
+        seen = np.isfinite(distances[:, i])  # unseen fingertips have not shown the hand left
+        armed |= bool(seen.any() and np.all(distances[seen, i] > config.open_above))
         if holding is None:
             k = int(np.argmin(distances[:, i]))
             switch = armed and distances[k, i] < config.close_below
         else:
             k = holding
             widening = 0.0
-            if width is not None and i >= held_from + config.open_frames:
-                widening = (width[i] - np.median(width[held_from:held_from + config.open_frames])) / 2
+            if width is not None and i >= gripped + config.open_frames:
+                widening = (width[i] - np.median(width[gripped:gripped + config.open_frames])) / 2
             if not np.isfinite(distances[k, i]) and widening <= config.release_gap:
                 continue  # the fingertips are not seen and the fingers have not opened: no evidence
             switch = distances[k, i] > config.open_above or widening > config.release_gap
@@ -81,9 +89,11 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
             run_len += 1
             if run_len >= (config.close_frames if holding is None else config.open_frames):
                 if holding is None:
+                    gripped = run_start  # the grasp's width is measured from here, where the fingers have closed
                     while pinch is not None and run_start > let_go:
-                        if (np.isfinite(distances[k, run_start - 1])  # seen, and not touching yet
-                                or np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i]) >= config.arrived):
+                        before = distances[k, run_start - 1]
+                        apart = np.isfinite(before) and before >= config.open_above  # seen off it
+                        if apart or np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i]) >= config.arrived:
                             break
                         run_start -= 1
                     holding, held_from = k, run_start
@@ -134,11 +144,13 @@ def change_points(signals: np.ndarray, config: SegmentConfig = SegmentConfig()) 
     return np.array(bkps[:-1], int)  # the last "breakpoint" is the end of the signal
 
 
-def interaction_segments(events: list[dict], cps_frames: np.ndarray, first_frame: int) -> list[dict]:
-    """[{"start", "goal", "event"}]: t_s = max{tau < t_g}, or the first frame if no change point precedes."""
+def interaction_segments(events: list[dict], cps_frames: np.ndarray, first_frame: int,
+                         goal_margin: int = SegmentConfig.goal_margin) -> list[dict]:
+    """[{"start", "goal", "event"}]: t_s = max{tau <= t_g - goal_margin}, or the first frame if no
+    change point precedes."""
     segments = []
     for e in events:
-        before = cps_frames[cps_frames < e["frame"]]
+        before = cps_frames[cps_frames <= e["frame"] - goal_margin]
         segments.append({"start": int(before.max()) if len(before) else int(first_frame), "goal": e["frame"],
                          "event": e["event"]})
     return segments
