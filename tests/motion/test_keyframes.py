@@ -94,11 +94,14 @@ def _held(m=60, close_at=10):
 
 
 def test_a_held_object_is_let_go_where_the_fingers_open():
-    """The carried object's distance never grows; the pinch widening by 2 x 8 mm from the grasp opens."""
+    """The carried object's distance never grows; the pinch widening by 2 x 12 mm from the grasp opens
+    (a pinch's measured width varies by 15 mm: 2 x 10 mm does not)."""
     d, width = _held(), np.full(60, 0.05)
-    width[30:] = 0.07  # each fingertip 10 mm off the surface it held
+    width[30:] = 0.08  # each fingertip 15 mm off the surface it held
     events = gripper_events(d, np.arange(60), width=width)
     assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (30, "open")]
+    width[30:] = 0.07
+    assert [e["event"] for e in gripper_events(d, np.arange(60), width=width)] == ["close"]
     assert [e["event"] for e in gripper_events(d, np.arange(60), width=np.full(60, 0.05))] == ["close"]
 
 
@@ -115,6 +118,15 @@ def test_a_take_that_ends_as_the_fingers_open_ends_with_the_opening():
     assert [e["event"] for e in gripper_events(d, np.arange(40), width=width)] == ["close"]
 
 
+def test_a_hand_last_seen_holding_on_lets_go_in_the_middle_of_the_unseen_rest():
+    """Samples 0-39 of a 60-frame take, the hand hidden after them still holding: no one ends a
+    demonstration holding on, so it opened unseen -- in the middle of frames 40-59, at 49."""
+    d = _held(40)
+    events = gripper_events(d, np.arange(40), width=np.full(40, 0.05), end=60)
+    assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (49, "open")]
+    assert [e["event"] for e in gripper_events(d, np.arange(40), width=np.full(40, 0.05))] == ["close"]
+
+
 def test_an_event_first_seen_after_missed_frames_is_dated_in_their_middle():
     """The fingers are seen holding up to frame 20 and open from frame 33 on (frames 21-32 missed):
     they opened somewhere in between, dated at 27; an event with no missed frames before it keeps its own."""
@@ -128,7 +140,7 @@ def test_an_event_first_seen_after_missed_frames_is_dated_in_their_middle():
 def test_no_new_grasp_until_the_hand_has_left():
     """Fingers opening next to what they put down do not grasp it again; after leaving, they may."""
     d, width = _held(90), np.full(90, 0.05)
-    width[30:] = 0.07
+    width[30:] = 0.08
     d[0, 30:45] = 0.002  # still touching the put-down object while opening
     d[0, 45:55] = 0.05  # the hand leaves
     d[0, 55:65] = 0.07
@@ -142,7 +154,7 @@ def test_unseen_fingertips_have_not_left():
     """A frame where the fingertips are not seen (infinite distance) is no evidence the hand left:
     the fingers still next to what they put down do not grasp it again after it."""
     d, width = _held(60), np.full(60, 0.05)
-    width[30:] = 0.07
+    width[30:] = 0.08
     d[0, 30:] = 0.002  # the opened fingers stay at the put-down object
     d[0, 40] = np.inf  # a frame without the fingertips
     events = gripper_events(d, np.arange(60), width=width)
@@ -163,14 +175,14 @@ def test_a_hidden_close_is_dated_back_to_where_the_pinch_arrived():
 
 
 def test_a_noisy_contact_is_dated_back_to_the_pinchs_arrival():
-    """A contact's gap reads 0-20 mm (the fingertips' noise): two samples under 5 mm in a row come
-    late, and the close goes back over the noisy ones, as long as the pinch was already there --
-    but not over a sample that saw the hand apart (over the 25 mm band)."""
+    """A contact's gap reads 0-20 mm (the fingertips' noise): the first sample under 5 mm comes late,
+    and the close goes back over the noisy ones, as long as the pinch was already there -- but not
+    over a sample that saw the hand apart (over the 25 mm band)."""
     m = 50
     d = np.full((1, m), 0.1)
-    d[0, 12:30] = [0.002, 0.008, 0.012, 0.003, 0.015, 0.007, 0.004, 0.011, 0.006, 0.009, 0.002, 0.016,
-                   0.013, 0.007, 0.003, 0.010, 0.006, 0.012]
-    d[0, 30:] = 0.002  # first two in a row under 5 mm: samples 30, 31
+    d[0, 12:30] = [0.006, 0.008, 0.012, 0.013, 0.015, 0.007, 0.014, 0.011, 0.006, 0.009, 0.012, 0.016,
+                   0.013, 0.007, 0.018, 0.010, 0.006, 0.012]
+    d[0, 30:] = 0.002  # first under 5 mm: sample 30
     pinch = np.zeros((1, m, 3))
     pinch[0, :12, 0] = np.linspace(0.2, 0.005, 12)  # arriving, then at the grasp from sample 12
     width = np.full(m, 0.09)
@@ -179,6 +191,28 @@ def test_a_noisy_contact_is_dated_back_to_the_pinchs_arrival():
     assert [(e["frame"], e["event"]) for e in events] == [(12, "close")]
     d[0, 20] = 0.04  # seen apart on the way: the close is no earlier than after it
     assert gripper_events(d, np.arange(m), width=width, pinch=pinch)[0]["frame"] == 21
+
+
+def test_a_pinch_seldom_under_5_mm_twice_in_a_row_closes():
+    """The gap dips under 5 mm and stays in the 25 mm band (hidden samples neither confirm nor
+    break): the gripper closes at the dip; a dip that leaves the band at once does not close."""
+    d = np.full((1, 40), 0.1)
+    d[0, 10:30] = [0.003, np.inf, 0.012, 0.004, 0.017, 0.009, 0.002, 0.021, 0.008, 0.011] * 2
+    assert [(e["frame"], e["event"]) for e in gripper_events(d, np.arange(40))] == [(10, "close"), (30, "open")]
+    d[0, 11:14] = 0.04
+    assert [e["frame"] for e in gripper_events(d, np.arange(40))] == [16, 30]  # the next dip, at 16
+
+
+def test_a_carried_object_is_let_go_where_the_fingers_open_not_by_its_noisy_gap():
+    """A carried object's model moves with the hand's noisy pose: its gap reads 3-4 cm while held.
+    Portable, it is let go where the fingers open; fixed, that gap is the hand leaving it."""
+    d, width = _held(), np.full(60, 0.05)
+    d[0, 20:30] = 0.035
+    width[40:] = 0.08
+    events = gripper_events(d, np.arange(60), width=width, portable=[True])
+    assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (40, "open")]
+    events = gripper_events(d, np.arange(60), width=width, portable=[False])
+    assert [(e["frame"], e["event"]) for e in events][:2] == [(10, "close"), (20, "open")]
 
 
 def test_the_grasp_width_is_measured_where_the_close_was_confirmed():

@@ -59,7 +59,7 @@ CARRIED = 0.08  # m: a carried object is within this of where it was a frame ago
 CARRIED_MARGIN = 0.02  # m: ...and within this of its bounding sphere where the hand holding it is seen
 SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no longer there
 REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fingers on it, maybe hidden)
-TAKEN_SHARE, TAKEN_WITHIN = 0.6, 30  # an object this much seen through within 30 frames of a reach is taken
+TAKEN_SHARE, TAKEN_WITHIN = 0.6, 60  # an object this much seen through within 2 s of a reach is taken
 STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
 GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
 SCALE_BAND = (0.65, 1.25)  # a lifted hand projecting outside this share of its detected size (against the
@@ -375,11 +375,12 @@ class _Tracking:
         ev = config.events
         for k, tr in enumerate(self.trackers):
             grasp = self.grasp_width[k]
-            widening = (width - np.median(grasp)) / 2 if len(grasp) >= ev.open_frames else 0.0
-            if (self.held[k] is not None or self.part[k] is not None) and len(grasp) < ev.open_frames:
+            widening = (width - np.median(grasp)) / 2 if len(grasp) >= ev.grasp_frames else 0.0
+            if (self.held[k] is not None or self.part[k] is not None) and len(grasp) < ev.grasp_frames:
                 grasp.append(width)
             if np.isfinite(dist[k, i]) or widening > ev.release_gap:  # let go, as the events judge it
-                self.apart[k] = self.apart[k] + 1 if dist[k, i] > ev.open_above or widening > ev.release_gap else 0
+                band = ev.carried_open if self.held[k] is not None else ev.open_above
+                self.apart[k] = self.apart[k] + 1 if dist[k, i] > band or widening > ev.release_gap else 0
             grips = k == nearest and dist[k, i] < config.hold_distance and not any(
                 self.held[j] is not None or self.part[j] is not None for j in range(len(self.trackers)) if j != k)
             if grips and tr.portable and self.held[k] is None:
@@ -420,7 +421,7 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     distance = np.minimum(dist.min(axis=0), FAR)
     opening = smooth_series(width[:, None], frames, config.smoothing_window)[:, 0]
     pinch = np.stack([(np.linalg.inv(T_cam_objs[k, frames]) @ grip_cam)[:, :3, 3] for k in range(len(trackers))])
-    events = gripper_events(dist, frames, config.events, opening, pinch)
+    events = gripper_events(dist, frames, config.events, opening, pinch, [t.portable for t in trackers], n)
     if not any(e["event"] == "close" for e in events) and not config.allow_no_events:
         raise UserError(f"{rec.path}: the hand never comes within {1000 * config.events.close_below:.0f} mm of an "
                         f"object ({len(trackers)} tracked; closest {1000 * distance.min():.0f} mm): no grasp to learn")

@@ -2,12 +2,13 @@
 
 Events: the core paper labels a keyframe where the hand-object distance falls under 5 mm.  A noisy
 distance crosses any threshold several times, so the status switches with hysteresis: it closes
-when the distance to an object stays under ``close_below`` for ``close_frames`` samples, and opens
-only when the hand has left that object for ``open_frames`` samples (its distance over
-``open_above``, a wider band, or the fingers opened off it; see ``gripper_events``).  Where the
-fingertips are not seen, the distance is infinite and counts for nothing.  Each event is stamped at
-the first sample of its run (or, where frames were missed just before that sample, in the middle
-of them).
+when the distance to an object falls under ``close_below`` and stays within a wider band,
+``open_above``, for ``close_frames`` samples (a pinch's measured gap reads 0-20 mm: it is seldom
+under 5 mm twice in a row), and opens only when the hand has left that object for ``open_frames``
+samples (its distance over that band -- ``carried_open`` for an object it carries -- or the fingers
+opened off it; see ``gripper_events``).  Where the fingertips are not seen, the distance is infinite
+and counts for nothing.  Each event is stamped at the first sample of its run (or, where frames were
+missed just before that sample, in the middle of them).
 
 Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), w(t), d(t)] and
 takes t_s = the last change point before each goal frame t_g (here: every gripper event).  The goal
@@ -19,6 +20,7 @@ point counts as a segment's start only ``goal_margin`` frames or more before its
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,9 +30,13 @@ import numpy as np
 class EventConfig:
     close_below: float = 0.005  # m, the core paper's threshold
     open_above: float = 0.025  # m: hysteresis band above it (the gap's noise while pinching)
-    close_frames: int = 2  # samples in a row under close_below that close the gripper (one may be a stray)
+    close_frames: int = 2  # samples seen in a row, the first under close_below, the rest within open_above
     open_frames: int = 3  # samples over open_above that open it
-    release_gap: float = 0.008  # m: fingertips this far off the surface they held have let go
+    carried_open: float = 0.06  # m: the band for an object the hand carries, whose model moves with the
+    # hand's noisy pose (its gap reads up to 4 cm while held): mostly the fingers opening tell it is let go
+    release_gap: float = 0.012  # m: fingertips this far off the surface they held have let go (a pinch's
+    # measured width varies by +-15 mm sample to sample; a hand letting go opens by 30 mm or more)
+    grasp_frames: int = 7  # samples from the close's confirmation whose median width is the grasp's
     arrived: float = 0.01  # m: a pinch this close to where the gripper closed had got there
     min_hold_frames: int = 5  # a shorter hold is the hand brushing past, not a grasp
 
@@ -47,42 +53,50 @@ class SegmentConfig:
 
 
 def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfig = EventConfig(),
-                   width: np.ndarray | None = None, pinch: np.ndarray | None = None) -> list[dict]:
+                   width: np.ndarray | None = None, pinch: np.ndarray | None = None,
+                   portable: Sequence[bool] | None = None, end: int | None = None) -> list[dict]:
     """[{"frame", "event": "close" | "open", "object": k}] from the hand's distance to each object,
     ``distances`` (K objects, M samples): the gripper closes on the first object that comes close
-    and opens when that same object is left.
+    and opens when that same object is left (``portable``, per object: the hand may carry it).
 
     A held object moves with the hand, so its measured distance says little about letting go; the
-    fingers' opening does: with the pinch ``width`` (M,), each fingertip is (w - w_grasp) / 2 off
-    the surface it held, w_grasp the median width over the first ``open_frames`` samples from the
-    one that confirmed the close (the fingers have closed there; a close dated back may not have).
-    The gripper opens where the distance stays over ``open_above``, or that fingertip gap over
-    ``release_gap``, for ``open_frames`` samples, at the first of them.  Fingers closing on an object
-    are often hidden (behind it, or behind the hand): given the ``pinch`` point in each object's frame
-    (K, M, 3), a close is dated back over the samples before it where the pinch was already within
-    ``arrived`` of where it closed and the fingertips unseen or within the hysteresis band
-    (``open_above``: a contact's gap reads that noisy): the hand had got there.  A hold shorter than
-    ``min_hold_frames`` samples was the hand brushing past: no events.  After letting go, the hand
-    grasps again only once it has been seen over ``open_above`` from every object (the opening
-    fingers stay near what they put down, and what it stands on).  A take that ends while the fingers are
-    letting go (fewer than ``open_frames`` samples left) ends with the opening.
+    fingers' opening does: with the pinch ``width`` (M,), each fingertip is (w - w_grasp) / 2 off the
+    surface it held, w_grasp the median width over the first ``grasp_frames`` samples from the one that
+    confirmed the close (the fingers have closed there; a close dated back may not have).  The gripper
+    opens where the distance stays over ``open_above`` (``carried_open`` if the object is portable), or
+    that fingertip gap over ``release_gap``, for ``open_frames`` samples, at the first of them.  Fingers
+    closing on an object are often hidden (behind it, or behind the hand): given the ``pinch`` point in
+    each object's frame (K, M, 3), a close is dated back over the samples before it where the pinch was
+    already within ``arrived`` of where it closed and the fingertips unseen or within the hysteresis
+    band (``open_above``: a contact's gap reads that noisy): the hand had got there.  A hold shorter
+    than ``min_hold_frames`` samples was the hand brushing past: no events.  After letting go, the hand
+    grasps again only once it has been seen over ``open_above`` from every object (the opening fingers
+    stay near what they put down, and what it stands on).  A take that ends while the fingers are
+    letting go (fewer than ``open_frames`` samples left) ends with the opening; one whose hand is last
+    seen holding on, given its frame count ``end``, with an opening in the middle of the frames after.
     """
     events, holding, run_start, run_len, held_from, let_go, gripped = [], None, 0, 0, 0, 0, 0
+    k = 0  # the object being closed on, or held
     armed = True  # after letting go, the next grasp comes only once the hand has left
     for i in range(distances.shape[1]):
         seen = np.isfinite(distances[:, i])  # unseen fingertips have not shown the hand left
         armed |= bool(seen.any() and np.all(distances[seen, i] > config.open_above))
-        if holding is None:
+        if holding is None and run_len:  # closing on k: the gap stays in the band, where it is seen
+            if not np.isfinite(distances[k, i]):
+                continue
+            switch = distances[k, i] < config.open_above
+        elif holding is None:
             k = int(np.argmin(distances[:, i]))
             switch = armed and distances[k, i] < config.close_below
         else:
             k = holding
             widening = 0.0
-            if width is not None and i >= gripped + config.open_frames:
-                widening = (width[i] - np.median(width[gripped:gripped + config.open_frames])) / 2
+            if width is not None and i >= gripped + config.grasp_frames:
+                widening = (width[i] - np.median(width[gripped:gripped + config.grasp_frames])) / 2
             if not np.isfinite(distances[k, i]) and widening <= config.release_gap:
                 continue  # the fingertips are not seen and the fingers have not opened: no evidence
-            switch = distances[k, i] > config.open_above or widening > config.release_gap
+            band = config.carried_open if portable is not None and portable[k] else config.open_above
+            switch = distances[k, i] > band or widening > config.release_gap
         if switch:
             if run_len == 0:
                 run_start = i
@@ -111,6 +125,10 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
         # The take ends as the fingers let go: too few samples are left to confirm it, but no one ends a
         # demonstration holding on, so what evidence there is decides.
         events.append({"frame": _onset(frames, run_start), "event": "open", "object": holding})
+    elif holding is not None and end is not None and len(frames) - held_from >= config.min_hold_frames:
+        # The hand is last seen holding on and the take ``end``s (its frame count) unseen: it let go
+        # somewhere in the rest; as _onset does, the middle of it.
+        events.append({"frame": int((frames[-1] + end) // 2), "event": "open", "object": holding})
     return events
 
 
