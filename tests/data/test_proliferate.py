@@ -138,3 +138,20 @@ def test_out_of_reach_episodes_are_dropped(demo):
         proliferate(demo, config)
     ok = proliferate(demo, replace(config, reach=ProliferationConfig().reach))
     assert len(ok) == 3 and all(e.T_world_ee[:, 2, 3].min() >= 0.0 for e in ok)
+
+
+def test_the_robot_grasp_never_bends_the_carry_into_the_table(demo):
+    """The demo's pinch reads 6 cm high at the close, its next sample 1 cm over the true close (lifting
+    noise): lowering the close to the robot's grasp takes the carry after it no deeper than that."""
+    config = ProliferationConfig(dwell=1)
+    phases = demo_phases(demo, config.dt, config.dwell)
+    close, dwell, after = np.flatnonzero(phases.phase == 1)[:3]
+    phases.T_obj_other["box"][after] = phases.T_obj_other["box"][close]  # the carry's first sample: the
+    phases.T_obj_gripper[after] = phases.T_obj_gripper[close]             # close's pose, 1 cm higher
+    phases.T_obj_gripper[after, 2, 3] += 0.01
+    phases.T_obj_gripper[[close, dwell], 2, 3] += 0.06  # the pinch read 6 cm high
+    episodes = [e for e in (make_episode(phases, config, np.random.default_rng(i)) for i in range(30)) if e is not None]
+    assert episodes, "every episode went through the table"
+    for ep in episodes:
+        closed = np.flatnonzero(ep.action[:, 6] > 0.5)  # from the close's step on, while carrying
+        assert np.all(ep.T_world_ee[closed, 2, 3] >= ep.T_world_ee[closed[0], 2, 3] - 1e-9)

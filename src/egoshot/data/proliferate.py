@@ -286,7 +286,9 @@ def _approach(T_from: np.ndarray, T_to: np.ndarray, n: int) -> np.ndarray:
 def _grasp_as_robot(T: np.ndarray, phases: DemoPhases, kept: np.ndarray, T_world: dict, s: float) -> np.ndarray:
     """World poses T (one per ``kept`` demo sample) bent so that each close on a portable object happens
     at the pose the executor closes at (``robot_grasp``): in full at the event and its dwell, fading in
-    over the samples before and out over those after it (half the neighbouring phases each)."""
+    over the samples before and out over those after it (half the neighbouring phases each).  A
+    sample the bend lowers goes no deeper than the close (the object stood on the table there: a
+    noisy demo's hand 1 cm lower just after it would put the jaws into the table)."""
     out = T.copy()
     ph = phases.phase[kept]
     for k in range(phases.n_events):
@@ -307,6 +309,7 @@ def _grasp_as_robot(T: np.ndarray, phases: DemoPhases, kept: np.ndarray, T_world
                 weights[i] = 0.5 * (1 + np.cos(np.pi * (m + 1) / (n + 1)))
         for i, a in weights.items():
             out[i, :3, 3] += a * dp
+            out[i, 2, 3] = max(out[i, 2, 3], min(goal[2, 3], T[i, 2, 3]))  # lowered no deeper than the close
             out[i, :3, :3] = geo.axis_angle_to_matrix(a * dr) @ out[i, :3, :3]
     return out
 
