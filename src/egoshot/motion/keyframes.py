@@ -76,7 +76,7 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     seen holding on, given its frame count ``end``, with an opening in the middle of the frames after.
     """
     events, holding, run_start, run_len, held_from, let_go, gripped = [], None, 0, 0, 0, 0, 0
-    k = 0  # the object being closed on, or held
+    k, w_grasp = 0, 0.0  # the object being closed on, or held; its grasp width
     armed = True  # after letting go, the next grasp comes only once the hand has left
     for i in range(distances.shape[1]):
         seen = np.isfinite(distances[:, i])  # unseen fingertips have not shown the hand left
@@ -92,7 +92,7 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
             k = holding
             widening = 0.0
             if width is not None and i >= gripped + config.grasp_frames:
-                widening = (width[i] - np.median(width[gripped:gripped + config.grasp_frames])) / 2
+                widening = (width[i] - w_grasp) / 2
             if not np.isfinite(distances[k, i]) and widening <= config.release_gap:
                 continue  # the fingertips are not seen and the fingers have not opened: no evidence
             band = config.carried_open if portable is not None and portable[k] else config.open_above
@@ -104,6 +104,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
             if run_len >= (config.close_frames if holding is None else config.open_frames):
                 if holding is None:
                     gripped = run_start  # the grasp's width is measured from here, where the fingers have closed
+                    if width is not None:
+                        w_grasp = float(np.median(width[gripped:gripped + config.grasp_frames]))
                     while pinch is not None and run_start > let_go:
                         before = distances[k, run_start - 1]
                         apart = np.isfinite(before) and before >= config.open_above  # seen off it
