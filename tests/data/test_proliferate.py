@@ -155,3 +155,22 @@ def test_the_robot_grasp_never_bends_the_carry_into_the_table(demo):
     for ep in episodes:
         closed = np.flatnonzero(ep.action[:, 6] > 0.5)  # from the close's step on, while carrying
         assert np.all(ep.T_world_ee[closed, 2, 3] >= ep.T_world_ee[closed[0], 2, 3] - 1e-9)
+
+
+def test_the_robot_grasp_straddles_the_objects_middle_along_the_jaws():
+    """A pinch seen 1 cm off a grape's middle along the closing axis would put one finger on its top:
+    the robot's jaws close across the middle.  Along the fingers' width (here a tube held near its
+    end) the hand's place is kept."""
+    from egoshot.data.proliferate import robot_grasp
+
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(400, 3))
+    grape = 0.012 * d / np.linalg.norm(d, axis=1, keepdims=True) + [0.0, 0.0, 0.012]
+    down = np.diag([1.0, -1.0, -1.0])  # approach from above, jaws closing along world y
+    key = geo.make_T(down, [0.005, 0.01, 0.02])
+    grasp = robot_grasp(key, grape)
+    assert abs(grasp[1, 3]) < 0.001 and np.isclose(grasp[0, 3], 0.005)
+    tube = np.column_stack([rng.uniform(-0.07, 0.07, 400), 0.01 * np.cos(t := rng.uniform(0, np.pi, 400)),
+                            0.01 + 0.01 * np.sin(t)])  # lying along x, 2 cm thick
+    grasp = robot_grasp(geo.make_T(down, [0.05, 0.008, 0.02]), tube)
+    assert abs(grasp[1, 3]) < 0.001 and np.isclose(grasp[0, 3], 0.05)

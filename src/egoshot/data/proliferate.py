@@ -32,6 +32,7 @@ from egoshot.perception.tracking import PORTABLE_SIZE
 COARSE_DT = 0.5  # s: one coarse action; the fine controller (and the robot's control step) runs 10x faster
 CARRIED = 0.03  # m: an object that moved this much while gripped was carried
 TIP_BELOW, TABLE_GAP = 0.007, 0.003  # m: where fingertips closing from above go (see robot_grasp)
+FINGER_HALF_WIDTH = 0.01  # m: the pads' half width (sim/robot.py): points this near the jaws' plane lie between them
 STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gripper closed (1), progress (1)
 
 
@@ -219,9 +220,12 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     hand is seen, not measured), and a hand is not a gripper.  The pads must cover the object's middle,
     or the pinch squeezes it out instead of lifting it: from above, the fingertips (the ee point) go
     ``TIP_BELOW`` under the middle (never closer than ``TABLE_GAP`` to the table); from the side, the
-    pose is raised to at least the middle.  And a hand's pinch may roll, but jaws closing on a standing
-    object must close level: the closing axis (y) is put in the table plane, the approach kept.  Other
-    grasps are the hand's."""
+    pose is raised to at least the middle.  A hand's pinch may roll, but jaws closing on a standing
+    object must close level: the closing axis (y) is put in the table plane, the approach kept.  And
+    the jaws must straddle the object: along the closing axis the pose goes to the middle of the
+    object's points between the fingers (a pinch seen 1 cm off a grape's middle puts one finger on its
+    top, which rolls it away); along the fingers' width the hand's place is kept (a tube held by its
+    end).  Other grasps are the hand's."""
     if np.ptp(cloud[:, :2], axis=0).max() >= PORTABLE_SIZE:
         return key
     key = key.copy()
@@ -236,6 +240,10 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
         z = key[:3, 2] - (key[:3, 2] @ y) * y
         z /= np.linalg.norm(z)
         key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    local = (cloud - key[:3, 3]) @ key[:3, :3]  # the object's points in the gripper's frame
+    between = local[np.abs(local[:, 0]) < FINGER_HALF_WIDTH]
+    if len(between):
+        key[:3, 3] += 0.5 * (between[:, 1].min() + between[:, 1].max()) * key[:3, 1]
     return key
 
 
