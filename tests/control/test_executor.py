@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from egoshot import geometry as geo
-from egoshot.control.executor import KEY_NEAR, KEY_REACHED, CoarseExecutor, observe_objects
+from egoshot.control.executor import KEY_NEAR, KEY_ON, CoarseExecutor, observe_objects
 from egoshot.perception.registration import register_upright
 from egoshot.policies.bundle import Bundle
 from egoshot.policies.diffusion.configuration import DiffusionConfig
@@ -131,7 +131,9 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     ex.env = SimpleNamespace(ee_T=lambda: ee["T"])
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]  # the policy asks to close
     assert ex._at_keyframe(np.eye(4)) and np.allclose(ex.target, key) and not ex.closed
-    ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 0.5 * KEY_REACHED])  # arrived
+    ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_ON])  # nearly there: not yet
+    assert ex._at_keyframe(np.eye(4)) and not ex.closed
+    ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 0.5 * KEY_ON])  # arrived
     assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
     ex.phase, ex.closed, ex.servo, ex.still = 0, False, 0, 0
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]

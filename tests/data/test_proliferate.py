@@ -158,19 +158,21 @@ def test_the_robot_grasp_never_bends_the_carry_into_the_table(demo):
 
 
 def test_the_robot_grasp_straddles_the_objects_middle_along_the_jaws():
-    """A pinch seen 1 cm off a grape's middle along the closing axis would put one finger on its top:
-    the robot's jaws close across the middle.  Along the fingers' width (here a tube held near its
-    end) the hand's place is kept."""
-    from egoshot.data.proliferate import robot_grasp
+    """A pinch seen 1 cm off a grape's middle along the closing axis would put one finger on its top,
+    and one 5 mm off along the fingers' width pinches it at the pads' edge: the robot's jaws close
+    across the middle, the pads wholly on it.  A long tube held near its end keeps the hand's place
+    along it, as far as the pads stay on the tube."""
+    from egoshot.data.proliferate import FINGER_HALF_WIDTH, robot_grasp
 
     rng = np.random.default_rng(0)
     d = rng.normal(size=(400, 3))
     grape = 0.012 * d / np.linalg.norm(d, axis=1, keepdims=True) + [0.0, 0.0, 0.012]
-    down = np.diag([1.0, -1.0, -1.0])  # approach from above, jaws closing along world y
-    key = geo.make_T(down, [0.005, 0.01, 0.02])
-    grasp = robot_grasp(key, grape)
-    assert abs(grasp[1, 3]) < 0.001 and np.isclose(grasp[0, 3], 0.005)
-    tube = np.column_stack([rng.uniform(-0.07, 0.07, 400), 0.01 * np.cos(t := rng.uniform(0, np.pi, 400)),
-                            0.01 + 0.01 * np.sin(t)])  # lying along x, 2 cm thick
+    down = np.diag([1.0, -1.0, -1.0])  # approach from above, jaws closing along world y, pads' width along x
+    grasp = robot_grasp(geo.make_T(down, [0.005, 0.01, 0.02]), grape)
+    assert abs(grasp[1, 3]) < 0.001 and abs(grasp[0, 3]) <= 0.012 - FINGER_HALF_WIDTH + 1e-3
+    t = rng.uniform(0, np.pi, 400)
+    tube = np.column_stack([rng.uniform(-0.07, 0.07, 400), 0.01 * np.cos(t), 0.01 + 0.01 * np.sin(t)])  # along x
     grasp = robot_grasp(geo.make_T(down, [0.05, 0.008, 0.02]), tube)
     assert abs(grasp[1, 3]) < 0.001 and np.isclose(grasp[0, 3], 0.05)
+    grasp = robot_grasp(geo.make_T(down, [0.066, 0.0, 0.02]), tube)  # 4 mm from its end
+    assert np.isclose(grasp[0, 3], tube[:, 0].max() - FINGER_HALF_WIDTH)

@@ -12,8 +12,8 @@ the robot's control rate, within the safety limits.
 
 The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
 of the event's pose in the reference frame, when the policy asks for the event (or within
-KEY_REACHED anyway), the robot goes onto that pose and the gripper closes or opens there.  With
-``keyframes=False`` (the ablation) the policy's own gripper command decides.
+KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON) and the gripper closes or
+opens there.  With ``keyframes=False`` (the ablation) the policy's own gripper command decides.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from egoshot.refine.fine import fine_observation
 CAMERAS = ("front", "side")
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
 KEY_NEAR, KEY_REACHED = 0.12, 0.01  # m: from a keyframe's pose, where an event may, and will, happen
+KEY_ON = 0.003  # m: on the pose: the gripper acts (a 1 cm miss pinches a grape at the pads' edge)
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose
 DWELL = 1  # coarse steps still after each gripper event, for the gripper to act
 
@@ -167,7 +168,7 @@ class CoarseExecutor:
         if self.servo:  # going onto the pose: once there (or after SERVO_STEPS), act the gripper, still
             self.servo += 1
             self.target = key
-            if gap < KEY_REACHED or self.servo > SERVO_STEPS:
+            if gap < KEY_ON or self.servo > SERVO_STEPS:
                 self.servo = 0
                 self._event(not self.closed)
             return True

@@ -225,7 +225,8 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     the jaws must straddle the object: along the closing axis the pose goes to the middle of the
     object's points between the fingers (a pinch seen 1 cm off a grape's middle puts one finger on its
     top, which rolls it away); along the fingers' width the hand's place is kept (a tube held by its
-    end).  Other grasps are the hand's."""
+    end) as far as the pads still rest wholly on the object (a grape pinched at a pad's edge rolls out
+    as the wrist turns), or centred on an object narrower than them.  Other grasps are the hand's."""
     if np.ptp(cloud[:, :2], axis=0).max() >= PORTABLE_SIZE:
         return key
     key = key.copy()
@@ -241,9 +242,11 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
         z /= np.linalg.norm(z)
         key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
     local = (cloud - key[:3, 3]) @ key[:3, :3]  # the object's points in the gripper's frame
-    between = local[np.abs(local[:, 0]) < FINGER_HALF_WIDTH]
-    if len(between):
-        key[:3, 3] += 0.5 * (between[:, 1].min() + between[:, 1].max()) * key[:3, 1]
+    lo, hi = local[:, 0].min() + FINGER_HALF_WIDTH, local[:, 0].max() - FINGER_HALF_WIDTH
+    x = 0.5 * (lo + hi) if lo > hi else float(np.clip(0.0, lo, hi))
+    between = local[np.abs(local[:, 0] - x) < FINGER_HALF_WIDTH]
+    y = 0.5 * (between[:, 1].min() + between[:, 1].max()) if len(between) else 0.0
+    key[:3, 3] += x * key[:3, 0] + y * key[:3, 1]
     return key
 
 
