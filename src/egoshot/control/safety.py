@@ -22,7 +22,11 @@ class Limits:
     workspace: tuple[tuple[float, ...], tuple[float, ...]] = ((0.15, -0.45, 0.005), (0.8, 0.45, 0.6))  # base frame, m
     max_speed: float = 0.25  # m/s: a held object slips out of faster, jerkier moves
     max_angular_speed: float = 1.5  # rad/s
-    gain: float = 6.0  # 1/s: proportional tracking of the target position
+    # 1/s: proportional tracking of the target position.  Its time constant (1/3 s) is two thirds of a
+    # coarse step, so the arm is still moving when the next target comes: at 6/s it stopped at every
+    # target and set off again at full speed, and a pinched grape crept out of the jaws (scale-grape:
+    # 25 -> 35 of 50 placed with the same policy).
+    gain: float = 3.0
     rotation_gain: float = 5.0  # 1/s: and of its orientation
 
 
