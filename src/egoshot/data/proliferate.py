@@ -243,10 +243,10 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
         key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
     local = (cloud - key[:3, 3]) @ key[:3, :3]  # the object's points in the gripper's frame
     lo, hi = local[:, 0].min() + FINGER_HALF_WIDTH, local[:, 0].max() - FINGER_HALF_WIDTH
-    x = 0.5 * (lo + hi) if lo > hi else float(np.clip(0.0, lo, hi))
-    between = local[np.abs(local[:, 0] - x) < FINGER_HALF_WIDTH]
-    y = 0.5 * (between[:, 1].min() + between[:, 1].max()) if len(between) else 0.0
-    key[:3, 3] += x * key[:3, 0] + y * key[:3, 1]
+    dx = 0.5 * (lo + hi) if lo > hi else float(np.clip(0.0, lo, hi))
+    between = local[np.abs(local[:, 0] - dx) < FINGER_HALF_WIDTH]
+    dy = 0.5 * (between[:, 1].min() + between[:, 1].max()) if len(between) else 0.0
+    key[:3, 3] += dx * key[:3, 0] + dy * key[:3, 1]
     return key
 
 
