@@ -141,24 +141,6 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     assert not ex._at_keyframe(np.eye(4)) and not ex.closed
 
 
-def test_an_event_refused_far_from_its_keyframe_voids_the_rest_of_the_plan(pick_and_place_demo):
-    """A policy asking to close 30 cm from the grasp: no close, and the lift it planned after the
-    close is not flown; the next step plans afresh."""
-    bundle = _tiny_bundle(pick_and_place_demo)
-    ex = CoarseExecutor(bundle)
-    ex.T_world = {n: np.eye(4) for n in bundle.clouds}
-    ex.clouds = {n: torch.from_numpy(c.astype(np.float32)) for n, c in bundle.clouds.items()}
-    ex.phase, ex.closed, ex.servo, ex.still = 0, False, 0, 0
-    ex.history = deque(maxlen=2)
-    far = ex._keypose() @ geo.make_T(p=[0.0, 0.0, -0.3])
-    ex.env = SimpleNamespace(ee_T=lambda: far)
-    close, lift = np.array([0, 0, 0, 0, 0, 0, 1.0]), np.array([0, 0, 0.1, 0, 0, 0, 1.0])
-    ex.queue = deque([close, lift, lift])
-    ex._next_target()
-    assert not ex.closed and ex.phase == 0 and not ex.queue
-    assert np.allclose(ex.target, far)  # the refused step's own motion (none), not the lift
-
-
 def test_nan_prediction_holds_the_arm(pick_and_place_demo):
     """A policy that predicts NaN makes the executor stay where it is, not raise or move."""
     bundle = _tiny_bundle(pick_and_place_demo)

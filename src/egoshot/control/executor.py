@@ -13,10 +13,7 @@ the robot's control rate, within the safety limits.
 The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
 of the event's pose in the reference frame, when the policy asks for the event (or within
 KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON) and the gripper closes or
-opens there; asked farther away, the event is refused and the rest of that plan, which assumed it,
-is dropped (pull-drawer's policy asked to close 15-25 cm above the part and then flew the lift it had
-planned after the close, again and again).  With ``keyframes=False`` (the ablation) the policy's own
-gripper command decides.
+opens there.  With ``keyframes=False`` (the ablation) the policy's own gripper command decides.
 """
 
 from __future__ import annotations
@@ -157,11 +154,8 @@ class CoarseExecutor:
         a = self.queue.popleft()
         T_ref_ee = np.linalg.inv(T_ref) @ self.env.ee_T()
         self.target = T_ref @ geo.integrate_twist(T_ref_ee, a[:3], a[3:6], self.bundle.coarse_dt)
-        if bool(a[6] > 0.5) != self.closed:
-            if not self.keyframes:
-                self._event(not self.closed)
-            else:  # an event refused (far from its keyframe): the rest of the plan assumed it happened
-                self.queue.clear()
+        if not self.keyframes and bool(a[6] > 0.5) != self.closed:
+            self._event(not self.closed)
 
     def _at_keyframe(self, T_ref: np.ndarray) -> bool:
         """Keyframe supervision: near the demo's gripper event pose (in the reference object's frame),
