@@ -7,7 +7,7 @@ import pytest
 
 from egoshot import geometry as geo
 from egoshot.data.proliferate import (STATE_DIM, ProliferationConfig, demo_phases, make_episode, own_clouds,
-                                      phase_references, poses_in_main, proliferate)
+                                      phase_references, poses_in_main, proliferate, recovery_episode)
 from egoshot.errors import UserError
 
 @pytest.fixture(scope="module")
@@ -136,7 +136,7 @@ def test_out_of_reach_episodes_are_dropped(demo):
     config = ProliferationConfig(episodes=3, reach=((0.15, -0.45, 0.0), (0.85, 0.45, 0.1)))
     with pytest.raises(UserError, match="reach"):
         proliferate(demo, config)
-    ok = proliferate(demo, replace(config, reach=ProliferationConfig().reach))
+    ok = proliferate(demo, replace(config, reach=ProliferationConfig().reach, recoveries=0))
     assert len(ok) == 3 and all(e.T_world_ee[:, 2, 3].min() >= 0.0 for e in ok)
 
 
@@ -161,7 +161,8 @@ def test_the_robot_grasp_straddles_the_objects_middle_along_the_jaws():
     """A pinch seen 1 cm off a grape's middle along the closing axis would put one finger on its top,
     and one 5 mm off along the fingers' width pinches it at the pads' edge: the robot's jaws close
     across the middle, the pads wholly on it.  A long tube held near its end keeps the hand's place
-    along it, as far as the pads stay on the tube."""
+    along it, as far as the pads stay on the tube.  A wheel lying flat touches the jaws across its
+    middle only: the pads are centred there, not left with the wheel at their edge."""
     from egoshot.data.proliferate import FINGER_HALF_WIDTH, robot_grasp
 
     rng = np.random.default_rng(0)
@@ -175,4 +176,41 @@ def test_the_robot_grasp_straddles_the_objects_middle_along_the_jaws():
     grasp = robot_grasp(geo.make_T(down, [0.05, 0.008, 0.02]), tube)
     assert abs(grasp[1, 3]) < 0.001 and np.isclose(grasp[0, 3], 0.05)
     grasp = robot_grasp(geo.make_T(down, [0.066, 0.0, 0.02]), tube)  # 4 mm from its end
-    assert np.isclose(grasp[0, 3], tube[:, 0].max() - FINGER_HALF_WIDTH)
+    assert -0.003 < tube[:, 0].max() - FINGER_HALF_WIDTH - grasp[0, 3] < 0.003  # the pads' edge at its end
+    r, a = np.sqrt(rng.uniform(0, 0.03 ** 2, 300)), rng.uniform(-np.pi, np.pi, 300)  # its top face, seen
+    wheel = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(300, 0.025)]) + rng.normal(0, 0.001, (300, 3))
+    grasp = robot_grasp(geo.make_T(down, [-0.011, 0.003, 0.02]), wheel)
+    assert abs(grasp[0, 3]) < 0.003 and abs(grasp[1, 3]) < 0.002
+
+
+def test_recovery_episodes_return_to_the_path_from_off_it(demo):
+    """A recovery episode starts off its episode's path, in one phase, and its actions lead back onto it
+    within ``recovery_steps``; from there it is the episode, step for step."""
+    config = ProliferationConfig(recovery_offset=0.05, recovery_turn=0.2)
+    phases = demo_phases(demo, config.dt, config.dwell)
+    rng = np.random.default_rng(0)
+    ep = next(e for e in (make_episode(phases, config, rng) for _ in range(20)) if e is not None)
+    knocks = 0
+    for _ in range(10):
+        rec = recovery_episode(ep, phases, config, rng)
+        if rec is None:
+            continue
+        j = len(ep.state) - len(rec.state)  # the episode's step the recovery starts at
+        m = config.recovery_steps
+        gap = np.linalg.norm(rec.T_world_ee[:, :3, 3] - ep.T_world_ee[j:, :3, 3], axis=1)
+        assert gap[0] <= config.recovery_offset + 1e-9 and np.allclose(gap[0], gap[1])
+        knocks += gap[0] > 0.01
+        assert np.all(np.diff(gap[1:m + 2]) <= 1e-9) and gap[m + 1] < 1e-9  # back on the path, steadily
+        assert len(set(ep.phase[j:j + m + 2])) == 1  # all within one phase
+        assert np.allclose(rec.state[m + 1:], ep.state[j + m + 1:]) and np.allclose(rec.action[m + 1:],
+                                                                                      ep.action[j + m + 1:])
+        # Integrating the recovery's actions from its first pose follows it back onto the path.
+        ref = phases.references[rec.phase[0]]
+        T_inv = np.linalg.inv(ep.T_world_obj[ref])
+        T = T_inv @ rec.T_world_ee[0]
+        for a in rec.action[:m + 1]:
+            T = geo.integrate_twist(T, a[:3], a[3:6], config.dt)
+        assert np.allclose(T, T_inv @ ep.T_world_ee[j + m + 1], atol=1e-6)
+    assert knocks >= 5
+    many = proliferate(demo, replace(config, episodes=4, recoveries=2))
+    assert 4 < len(many) <= 12 and all(np.isfinite(e.action).all() for e in many)

@@ -10,7 +10,9 @@ world may turn them any way) -- scales them, and rebuilds the world trajectory p
 phase mapped through its reference's new pose, blended from where its first event happens over its
 first half, after an approach from the robot's start pose; closes on portable objects are bent onto
 the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace.  Episodes out of
-reach or through the table are dropped.
+reach or through the table are dropped.  Each episode also gives recovery episodes: from a random
+step on, knocked off its path and brought back (``recovery_episode``), so the policy learns to return
+to the path, not only to replay it.
 
 An episode is what a policy sees and does every coarse step (``COARSE_DT``): the reference object's
 cloud and the robot state in its frame (``state_vector``), and the directional action to the next step
@@ -60,6 +62,11 @@ class ProliferationConfig:
     max_angular_speed: float = 1.0  # rad/s
     dwell: int = 1  # coarse steps still at each gripper event, for the gripper to act
     robot_grasps: bool = True  # closes on portable objects bent onto ``robot_grasp``'s pose
+    # Recovery episodes (``recovery_episode``): per episode, this many more, knocked off its path and back.
+    recoveries: int = 1
+    recovery_offset: float = 0.06  # m
+    recovery_turn: float = np.radians(12)  # rad
+    recovery_steps: int = 4  # coarse steps back onto the path
     jitter: float = 0.002  # m: per-point noise of the clouds
     dropout: float = 0.3  # up to this share of each cloud's points dropped
     n_points: int = 512
@@ -224,9 +231,10 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     object must close level: the closing axis (y) is put in the table plane, the approach kept.  And
     the jaws must straddle the object: along the closing axis the pose goes to the middle of the
     object's points between the fingers (a pinch seen 1 cm off a grape's middle puts one finger on its
-    top, which rolls it away); along the fingers' width the hand's place is kept (a tube held by its
-    end) as far as the pads still rest wholly on the object (a grape pinched at a pad's edge rolls out
-    as the wrist turns), or centred on an object narrower than them.  Other grasps are the hand's."""
+    top, which rolls it away); along the fingers' width, on an object long along them the hand's
+    place is kept (a tube held by its end) as far as the pads still rest wholly on it, and a compact
+    one is gripped across its middle (a wheel pinched 1 cm off it sits at a pad's edge, and slides
+    out as the wrist turns).  Other grasps are the hand's."""
     if np.ptp(cloud[:, :2], axis=0).max() >= PORTABLE_SIZE:
         return key
     key = key.copy()
@@ -242,11 +250,14 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
         z /= np.linalg.norm(z)
         key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
     local = (cloud - key[:3, 3]) @ key[:3, :3]  # the object's points in the gripper's frame
-    lo, hi = local[:, 0].min() + FINGER_HALF_WIDTH, local[:, 0].max() - FINGER_HALF_WIDTH
-    dx = 0.5 * (lo + hi) if lo > hi else float(np.clip(0.0, lo, hi))
+    (x_lo, y_lo), (x_hi, y_hi) = np.percentile(local[:, :2], [2, 98], axis=0)  # a stray point is no edge
+    if x_hi - x_lo > 2 * (y_hi - y_lo):  # long along the pads: the hand's place, the pads wholly on it
+        dx = float(np.clip(0.0, x_lo + FINGER_HALF_WIDTH, max(x_lo, x_hi - FINGER_HALF_WIDTH)))
+    else:  # compact: the jaws close across its middle
+        dx = 0.5 * (x_lo + x_hi)
     between = local[np.abs(local[:, 0] - dx) < FINGER_HALF_WIDTH]
     dy = 0.5 * (between[:, 1].min() + between[:, 1].max()) if len(between) else 0.0
-    key[:3, 3] += dx * key[:3, 0] + dy * key[:3, 1]
+    key[:2, 3] += (dx * key[:3, 0] + dy * key[:3, 1])[:2]  # across the object, at the height set above
     return key
 
 
@@ -413,13 +424,22 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     lo, hi = (np.asarray(b) for b in config.reach)
     if np.any(T_ee[:, :3, 3] < lo) or np.any(T_ee[:, :3, 3] > hi):
         return None
-    # What the policy sees and does each step.  The executor knows the phase only from its own gripper
-    # commands, so a step's frame, state and action belong to the phase before its command is given:
-    # the event's step still sits in the old phase, and issues the new command.
+    clouds = np.stack([_augment_cloud(phases.clouds[name], s, config, rng) for name in phases.clouds])
+    # The executor knows the phase only from its own gripper commands, so a step's frame, state and
+    # action belong to the phase before its command is given: the event's step still sits in the old
+    # phase, and issues the new command.
     seen_phase = np.concatenate([[0], phase[:-1]])
     command_before = np.concatenate([[False], closed[:-1]])
+    return _policy_view(phases, T_world, clouds, T_ee, seen_phase, command_before, closed, config.dt,
+                        demo_start=n_app, scale=s)
+
+
+def _policy_view(phases: DemoPhases, T_world: dict, clouds: np.ndarray, T_ee: np.ndarray, seen_phase: np.ndarray,
+                 command_before: np.ndarray, closed: np.ndarray, dt: float, demo_start: int = 0,
+                 scale: float = 1.0) -> Episode:
+    """The episode along the world path ``T_ee``: per step, the phase and gripper command the
+    executor knows before it, and the command it gives."""
     names = list(phases.clouds)
-    clouds = np.stack([_augment_cloud(phases.clouds[name], s, config, rng) for name in names])
     n = len(T_ee)
     cloud_index = np.empty(n, int)
     state = np.empty((n, STATE_DIM), np.float32)
@@ -430,20 +450,50 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
         cloud_index[j] = names.index(ref)
         state[j] = state_vector(T_inv @ T_ee[j], command_before[j], seen_phase[j] / max(1, phases.n_events))
         nxt = min(j + 1, n - 1)
-        action[j] = directional_action(T_inv @ T_ee[j], T_inv @ T_ee[nxt], config.dt, float(closed[j]))
+        action[j] = directional_action(T_inv @ T_ee[j], T_inv @ T_ee[nxt], dt, float(closed[j]))
     return Episode(clouds=clouds, cloud_index=cloud_index, state=state, action=action, phase=seen_phase,
-                   T_world_ee=T_ee, T_world_obj=T_world, demo_start=n_app, scale=s)
+                   T_world_ee=T_ee, T_world_obj=T_world, demo_start=demo_start, scale=scale)
+
+
+def recovery_episode(ep: Episode, phases: DemoPhases, config: ProliferationConfig,
+                     rng: np.random.Generator) -> Episode | None:
+    """``ep`` from a random step on, knocked off its path there (up to ``recovery_offset`` and
+    ``recovery_turn``) and brought back onto it over ``recovery_steps`` steps, within one phase (as
+    DART does for behaviour cloning): a policy trained on the path alone replays its motion from
+    wherever its own imprecision leaves the arm, and drifts further; one that has seen the way back
+    returns.  None if no phase is long enough or the knocked path leaves the robot's reach."""
+    n, m = len(ep.state), config.recovery_steps
+    j = np.arange(max(1, ep.demo_start), n - m - 1)
+    j = j[ep.phase[j - 1] == ep.phase[j + m + 1]]  # no event from j - 1 to j + m
+    if not len(j):
+        return None
+    j = int(rng.choice(j))
+    direction = rng.normal(size=(2, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    dp = direction[0] * config.recovery_offset * rng.random() ** (1 / 3)  # uniform in the ball
+    dr = direction[1] * config.recovery_turn * rng.random()
+    fade = np.concatenate([[1.0], 0.5 * (1 + np.cos(np.pi * np.arange(m + 1) / m))])  # steps j-1 .. j+m
+    T = ep.T_world_ee[j - 1:].copy()
+    for i, a in enumerate(fade):
+        T[i, :3, 3] += a * dp
+        T[i, :3, :3] = geo.axis_angle_to_matrix(a * dr) @ T[i, :3, :3]
+    lo, hi = (np.asarray(b) for b in config.reach)
+    if np.any(T[:, :3, 3] < lo) or np.any(T[:, :3, 3] > hi):
+        return None
+    return _policy_view(phases, ep.T_world_obj, ep.clouds, T, ep.phase[j - 1:], ep.state[j - 1:, 9] > 0.5,
+                        ep.action[j - 1:, 6] > 0.5, config.dt, demo_start=max(0, ep.demo_start - j + 1),
+                        scale=ep.scale)
 
 
 def proliferate(demo: Demo, config: ProliferationConfig = ProliferationConfig(), progress: bool = False,
                 phases: DemoPhases | None = None) -> list[Episode]:
-    """``config.episodes`` valid episodes from one demo (drawing more where some are dropped); ``phases``:
-    the demo's ``demo_phases`` at ``config``'s dt and dwell, if the caller has them already."""
+    """``config.episodes`` valid episodes from one demo (drawing more where some are dropped), then
+    ``config.recoveries`` recovery episodes of each (fewer where they leave the reach); ``phases``: the demo's ``demo_phases`` at ``config``'s dt and dwell, if the caller has them already."""
     from tqdm import tqdm
 
     phases = phases or demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(config.seed)
-    episodes, tries = [], 0
+    episodes, recoveries, tries = [], [], 0
     bar = tqdm(total=config.episodes, desc="proliferate", unit="ep", disable=not progress, leave=False)
     while len(episodes) < config.episodes:
         tries += 1
@@ -454,6 +504,8 @@ def proliferate(demo: Demo, config: ProliferationConfig = ProliferationConfig(),
         ep = make_episode(phases, config, rng)
         if ep is not None:
             episodes.append(ep)
+            recoveries += [r for r in (recovery_episode(ep, phases, config, rng) for _ in range(config.recoveries))
+                           if r is not None]
             bar.update()
     bar.close()
-    return episodes
+    return episodes + recoveries
