@@ -488,7 +488,8 @@ def recovery_episode(ep: Episode, phases: DemoPhases, config: ProliferationConfi
 def proliferate(demo: Demo, config: ProliferationConfig = ProliferationConfig(), progress: bool = False,
                 phases: DemoPhases | None = None) -> list[Episode]:
     """``config.episodes`` valid episodes from one demo (drawing more where some are dropped), then
-    ``config.recoveries`` recovery episodes of each (fewer where they leave the reach); ``phases``: the demo's ``demo_phases`` at ``config``'s dt and dwell, if the caller has them already."""
+    ``config.recoveries`` recovery episodes of each (fewer where they leave the reach); ``phases``: the
+    demo's ``demo_phases`` at ``config``'s dt and dwell, if the caller has them already."""
     from tqdm import tqdm
 
     phases = phases or demo_phases(demo, config.dt, config.dwell)
