@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from egoshot import geometry as geo
-from egoshot.control.executor import KEY_NEAR, KEY_ON, CoarseExecutor, observe_objects
+from egoshot.control.executor import KEY_NEAR, KEY_ON, PRE_GRASP, CoarseExecutor, observe_objects
 from egoshot.perception.registration import register_upright
 from egoshot.policies.bundle import Bundle
 from egoshot.policies.diffusion.configuration import DiffusionConfig
@@ -139,6 +139,15 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_NEAR])  # too far: the request is not granted
     assert not ex._at_keyframe(np.eye(4)) and not ex.closed
+    # Asked from beside the object, low: the arm lines up over the pose first, then comes down onto it.
+    ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
+    ee["T"] = key @ geo.make_T(p=[0.05, 0.0, 0.0])
+    assert ex._at_keyframe(np.eye(4)) and not ex.closed
+    assert np.allclose(ex.target[:3, 3], key[:3, 3] - PRE_GRASP * key[:3, 2])
+    ee["T"] = key @ geo.make_T(p=[0.003, 0.0, -PRE_GRASP])  # over it
+    assert ex._at_keyframe(np.eye(4)) and np.allclose(ex.target, key) and not ex.closed
+    ee["T"] = key
+    assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
 
 
 def test_nan_prediction_holds_the_arm(pick_and_place_demo):

@@ -12,8 +12,9 @@ the robot's control rate, within the safety limits.
 
 The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
 of the event's pose in the reference frame, when the policy asks for the event (or within
-KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON) and the gripper closes or
-opens there.  With ``keyframes=False`` (the ablation) the policy's own gripper command decides.
+KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON; to a close, down its approach
+line) and the gripper closes or opens there.  With ``keyframes=False`` (the ablation) the policy's own
+gripper command decides.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ CAMERAS = ("front", "side")
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
 KEY_NEAR, KEY_REACHED = 0.12, 0.01  # m: from a keyframe's pose, where an event may, and will, happen
 KEY_ON = 0.003  # m: on the pose: the gripper acts (a 1 cm miss pinches a grape at the pads' edge)
-SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose
+SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose (and as many more to its pre-grasp)
+PRE_GRASP = 0.05  # m: back along the approach from a close's pose, where the arm lines up first
 DWELL = 1  # coarse steps still after each gripper event, for the gripper to act
 
 
@@ -101,6 +103,7 @@ class CoarseExecutor:
         self.history: deque = deque(maxlen=self.policy.config.n_obs_steps)
         self.tick = 0
         self.servo = 0  # coarse steps spent going onto a keyframe's pose
+        self.pre_steps = 0  # of them, lining up over it first (``_servo_target``)
         self.still = 0  # coarse steps left to stay still while the gripper acts
         self.nan_plans = 0  # predictions refused for NaN
         self.target = env.ee_T()
@@ -166,17 +169,33 @@ class CoarseExecutor:
         key = T_ref @ self._keypose()
         gap = np.linalg.norm(key[:3, 3] - self.env.ee_T()[:3, 3])
         if self.servo:  # going onto the pose: once there (or after SERVO_STEPS), act the gripper, still
-            self.servo += 1
-            self.target = key
+            self.target = self._servo_target(key)
+            if self.target is key:  # lining up over it does not count
+                self.servo += 1
             if gap < KEY_ON or self.servo > SERVO_STEPS:
                 self.servo = 0
                 self._event(not self.closed)
             return True
         asks = bool(self.queue) and bool(self.queue[0][6] > 0.5) != self.closed
         if gap < KEY_REACHED or (asks and gap < KEY_NEAR):
-            self.servo, self.target = 1, key
+            self.servo, self.pre_steps = 1, 0
+            self.target = self._servo_target(key)
             return True
         return False
+
+    def _servo_target(self, key: np.ndarray) -> np.ndarray:
+        """Where the arm goes on its way onto a keyframe's pose: the pose itself, except on the way to
+        a close from off its approach line (the gripper's z through it), where it goes first to
+        PRE_GRASP back along that line: open fingers coming in from the side, low, sweep the object
+        away (pull-drawer's wheels); from above they come down around it."""
+        offset = self.env.ee_T()[:3, 3] - key[:3, 3]
+        lateral = np.linalg.norm(offset - (offset @ key[:3, 2]) * key[:3, 2])
+        if self.closed or lateral < KEY_REACHED or self.pre_steps >= SERVO_STEPS:
+            return key
+        self.pre_steps += 1
+        pre = key.copy()
+        pre[:3, 3] -= PRE_GRASP * key[:3, 2]
+        return pre
 
     def _keypose(self) -> np.ndarray:
         """The event's pose in the reference frame; a close on a portable object where a parallel gripper
