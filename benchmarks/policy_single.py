@@ -3,9 +3,10 @@
 For each task: ``synthesize`` an egocentric recording (seed 0, calm camera), ``extract`` it with the
 simulated hand detector (not the ground truth), train a DP3-encoder diffusion policy on the
 proliferated demo (``train_bundle``, preset quick), and evaluate it with the coarse executor over
-``--episodes`` trials on environment seeds from 1000 (never used in training or development), the
-task's object variants cycled.  Prints one JSON line: per task final success rate, average length,
-subtask counts, training and evaluation time.  A task whose extraction or training fails is reported
+``--episodes`` trials on environment seeds from 4000 (never used in training or development; the
+seeds from 1000 it used before have been used in development since), the task's object variants
+cycled.  Prints one JSON line: per task final success rate, average length, subtask counts, training
+and evaluation time.  A task whose extraction or training fails is reported
 with its message.
 Run: .venv/bin/python benchmarks/policy_single.py [--tasks ...] [--episodes 50] [--preset quick] [--jobs 1]
 """
@@ -20,6 +21,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from egoshot.sim import TASKS
+
+EVAL_SEED = 4000
 
 
 def one(task: str, episodes: int, preset: str, seed: int, tmp: str, threads: int) -> dict:
@@ -50,7 +53,7 @@ def one(task: str, episodes: int, preset: str, seed: int, tmp: str, threads: int
                references=bundle.references)
     env = make(task, robot="panda")
     try:
-        summary = evaluate(env, CoarseExecutor(bundle, seed=seed), episodes, seed=1000, progress=False,
+        summary = evaluate(env, CoarseExecutor(bundle, seed=seed), episodes, seed=EVAL_SEED, progress=False,
                            variants=list(env.task.variants))
     finally:
         env.close()

@@ -34,6 +34,22 @@ def test_register_upright_recovers_a_turned_and_moved_object():
     assert not reg.ambiguous
 
 
+def test_register_upright_keeps_to_turns_that_face_the_robot():
+    """Told the object faces the robot to within 90 deg, a fit facing away is not taken: the L-shape,
+    really turned to face away, is fitted facing the robot instead (its best fit that does)."""
+    model = np.concatenate([_box_surface((0.16, 0.05, 0.08)), _box_surface((0.05, 0.12, 0.08)) + [0.055, 0.085, 0]])
+    facing = np.array([-1.0, 0.0])  # its front, toward -x
+    T_away = geo.make_T(geo.axis_angle_to_matrix([0, 0, np.radians(160)]), [0.5, -0.1, 0.0])
+    observed = geo.transform_points(T_away, model) + np.random.default_rng(0).normal(0, 0.001, model.shape)
+
+    def facing_robot(T):
+        d, to = T[:2, :2] @ facing, -T[:2, 3]
+        return np.degrees(np.arccos(d @ to / np.linalg.norm(to)))
+
+    assert facing_robot(register_upright(model, observed, facing, np.zeros(3)).T_world_obj) > 150
+    assert facing_robot(register_upright(model, observed, facing, np.zeros(3), np.radians(90)).T_world_obj) <= 90
+
+
 def test_small_object_faces_the_robot():
     """A grape-sized object shows no usable turn: its demo 'facing' direction is turned toward the robot."""
     model = _box_surface((0.02, 0.02, 0.02), n=5)

@@ -40,6 +40,11 @@ KEY_ON = 0.003  # m: on the pose: the gripper acts (a 1 cm miss pinches a grape 
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose (and as many more to its pre-grasp)
 PRE_GRASP = 0.05  # m: back along the approach from a close's pose, where the arm lines up first
 DWELL = 1  # coarse steps still after each gripper event, for the gripper to act
+# rad: the first phase's object shows the robot the side it showed the person (proliferation placed it
+# so), within a half turn: its fits that face away are wrong ones of a near-square footprint
+# (pull-drawer's cabinet: 7 of 50 scenes fitted 90 deg off, 112-121 deg from facing the robot and its
+# handle 29 cm from the real one; the right fits, 29-64 deg: the person stood off to one side).
+FACING_WITHIN = np.radians(90)
 
 
 def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
@@ -80,8 +85,10 @@ class CoarseExecutor:
         free = list(range(len(clusters)))
         for name in self.bundle.references_by_size():
             model = self.bundle.clouds[name]
-            best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base), c) for c in free
-                        if _similar_size(model, clusters[c])), key=lambda rc: rc[0].score, default=None)
+            # The first phase's object was placed facing the robot as it faced the person (proliferation).
+            within = FACING_WITHIN if name == self.bundle.references[0] else None
+            best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base, within), c)
+                        for c in free if _similar_size(model, clusters[c])), key=lambda rc: rc[0].score, default=None)
             if best is None:
                 best = max(((register_upright(model, clusters[c]), c) for c in free), key=lambda rc: rc[0].score)
             reg, c = best

@@ -38,10 +38,11 @@ def _score(a: np.ndarray, b: np.ndarray, tree_b: cKDTree, tree_a: cKDTree) -> fl
 
 
 def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray | None = None,
-                     toward: np.ndarray | None = None) -> Registration:
+                     toward: np.ndarray | None = None, within: float | None = None) -> Registration:
     """T_world_obj placing ``model`` (P, 3; its own frame, z up, origin on the table) on ``observed``
     (Q, 3; world frame, z up).  ``facing``: a unit (x, y) direction in the model frame; ``toward``: a
-    world point it should face when turns tie."""
+    world point it should face when turns tie, and, with ``within`` (rad), one it is known to face
+    to within that: turns facing further away are not considered (unless no turn is left)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -62,13 +63,17 @@ def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray
         T = _upright(np.array(T))
         moved = geo.transform_points(T, model_pts)
         candidates.append((_score(moved, obs_pts, tree_obs, cKDTree(moved)), T))
+    small = np.ptp(model_pts[:, :2], axis=0).max() < SMALL  # no turn to see (set to face ``toward`` below)
+    if within is not None and facing is not None and toward is not None and not small:
+        kept = [(s, T) for s, T in candidates if _facing_angle(T, facing, toward) <= within]
+        candidates = kept or candidates
     best = max(s for s, _ in candidates)
     ties = [(s, T) for s, T in candidates if s >= best - TIE]
     score, T = max(ties, key=lambda c: c[0])
     ambiguous = len(ties) > 1 and max(geo.rotation_distance(T[:3, :3], U[:3, :3]) for _, U in ties) > 0.3
     if facing is not None and toward is not None:
         to = np.asarray(toward, float)[:2] - T[:2, 3]
-        if np.ptp(model_pts[:, :2], axis=0).max() < SMALL:  # no turn to see: face ``toward``, about the centre
+        if small:  # face ``toward``, about the centre
             yaw = np.arctan2(to[1], to[0]) - np.arctan2(facing[1], facing[0])
             R = geo.axis_angle_to_matrix([0.0, 0.0, yaw])
             # Partial views make ICP slide on a small object: centre its box on the observed box.
@@ -81,6 +86,12 @@ def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray
                 return d @ (np.asarray(toward, float)[:2] - U[:2, 3])
             score, T = max(ties, key=lambda c: faces(c[1]))
     return Registration(T_world_obj=T, score=float(score), ambiguous=bool(ambiguous))
+
+
+def _facing_angle(T: np.ndarray, facing: np.ndarray, toward: np.ndarray) -> float:
+    """The angle between the placed model's ``facing`` direction and the direction to ``toward``."""
+    d, to = T[:2, :2] @ np.asarray(facing, float), np.asarray(toward, float)[:2] - T[:2, 3]
+    return float(np.arccos(np.clip(d @ to / max(np.linalg.norm(d) * np.linalg.norm(to), 1e-9), -1.0, 1.0)))
 
 
 def _upright(T: np.ndarray) -> np.ndarray:
