@@ -88,9 +88,10 @@ def test_bundle_round_trip_and_cli_errors(pick_and_place_demo, tmp_path, capsys)
     assert "not a bundle" in capsys.readouterr().err
 
 
-def test_pretrained_policy_is_trained_once_and_cached(tmp_path):
+def test_pretrained_policy_is_trained_once_and_cached(tmp_path, monkeypatch):
     """The same pretraining config loads the cached policy (same predictions, no new training);
-    another config gets another cache entry."""
+    another config, or other proliferation settings, get another cache entry."""
+    from egoshot.data.proliferate import ProliferationConfig
     from egoshot.policies.pretrained import PretrainConfig, pretrained_policy
 
     config = PretrainConfig(kinds=("reach",), demos_per_kind=2, episodes_per_demo=2, policy=SMALL,
@@ -104,3 +105,6 @@ def test_pretrained_policy_is_trained_once_and_cached(tmp_path):
     g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     assert torch.equal(first.predict_action(pts, st, g()), again.predict_action(pts, st, g()))
     assert replace(config, seed=1).key() != config.key()
+    key = config.key()
+    monkeypatch.setattr(PretrainConfig, "proliferation", lambda self, i: ProliferationConfig(recoveries=0))
+    assert config.key() != key

@@ -42,8 +42,14 @@ class PretrainConfig:
     policy: DiffusionConfig = field(default_factory=DiffusionConfig)
     train: TrainConfig = PRESETS["quick"]
 
+    def proliferation(self, demo_index: int) -> ProliferationConfig:
+        return ProliferationConfig(episodes=self.episodes_per_demo, n_points=self.policy.n_points,
+                                   seed=self.seed + demo_index)
+
     def key(self) -> str:
-        doc = json.dumps({**asdict(self), "policy": self.policy.to_dict(), "egoshot": __version__}, sort_keys=True)
+        # The proliferation's settings too: a policy trained on other episodes is another policy.
+        doc = json.dumps({**asdict(self), "policy": self.policy.to_dict(), "egoshot": __version__,
+                          "proliferation": asdict(self.proliferation(0))}, sort_keys=True, default=float)
         return hashlib.sha256(doc.encode()).hexdigest()[:16]
 
 
@@ -65,9 +71,7 @@ def pretrained_policy(config: PretrainConfig = PretrainConfig(), cache: Path | N
                                  progress=progress)
     episodes = []
     for i, path in enumerate(demos):
-        prolif = ProliferationConfig(episodes=config.episodes_per_demo, n_points=config.policy.n_points,
-                                     seed=config.seed + i)
-        episodes += proliferate(Demo.load(path), prolif)
+        episodes += proliferate(Demo.load(path), config.proliferation(i))
     torch.manual_seed(config.seed)
     policy = DiffusionPolicy(config.policy)
     data = WindowDataset(episodes, config.policy.n_obs_steps, config.policy.horizon)
