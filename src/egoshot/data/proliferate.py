@@ -291,8 +291,16 @@ def _blend(T: np.ndarray, T_was: np.ndarray, T_is: np.ndarray, n: int) -> np.nda
     still = int(np.argmax(~np.all(np.isclose(T, T[0], atol=1e-12), axis=(1, 2)))) or len(T)
     for i in range(len(T)):
         a = 1.0 if i < still else 0.5 * (1 + np.cos(np.pi * min(1.0, (i - still + 1) / n)))  # 1 -> 0
-        out[i, :3, 3] += a * dp
-        out[i, :3, :3] = geo.axis_angle_to_matrix(a * dr) @ T[i, :3, :3]
+        out[i] = _nudged(T[i], a, dp, dr)
+    return out
+
+
+def _nudged(T: np.ndarray, a: float, dp: np.ndarray, dr: np.ndarray) -> np.ndarray:
+    """Pose T moved by the share ``a`` of the offset ``dp`` and turned by that of the rotation vector
+    ``dr`` (world frame, about its own position)."""
+    out = T.copy()
+    out[:3, 3] += a * dp
+    out[:3, :3] = geo.axis_angle_to_matrix(a * dr) @ T[:3, :3]
     return out
 
 
@@ -330,9 +338,8 @@ def _grasp_as_robot(T: np.ndarray, phases: DemoPhases, kept: np.ndarray, T_world
             for m, i in enumerate(side[:n]):
                 weights[i] = 0.5 * (1 + np.cos(np.pi * (m + 1) / (n + 1)))
         for i, a in weights.items():
-            out[i, :3, 3] += a * dp
+            out[i] = _nudged(out[i], a, dp, dr)
             out[i, 2, 3] = max(out[i, 2, 3], min(goal[2, 3], T[i, 2, 3]))  # lowered no deeper than the close
-            out[i, :3, :3] = geo.axis_angle_to_matrix(a * dr) @ out[i, :3, :3]
     return out
 
 
@@ -475,8 +482,7 @@ def recovery_episode(ep: Episode, phases: DemoPhases, config: ProliferationConfi
     fade = np.concatenate([[1.0], 0.5 * (1 + np.cos(np.pi * np.arange(m + 1) / m))])  # steps j-1 .. j+m
     T = ep.T_world_ee[j - 1:].copy()
     for i, a in enumerate(fade):
-        T[i, :3, 3] += a * dp
-        T[i, :3, :3] = geo.axis_angle_to_matrix(a * dr) @ T[i, :3, :3]
+        T[i] = _nudged(T[i], a, dp, dr)
     lo, hi = (np.asarray(b) for b in config.reach)
     if np.any(T[:, :3, 3] < lo) or np.any(T[:, :3, 3] > hi):
         return None
