@@ -19,10 +19,20 @@ def test_phase_references_follow_the_events(demo):
     """Approach the cube, carry it relative to the box it is put on, retreat from the box."""
     assert phase_references(demo, own_clouds(demo), poses_in_main(demo)) == ["cube", "box", "box"]
     phases = demo_phases(demo)
-    assert np.allclose(phases.facing["cube"], [0.0, 1.0], atol=1e-6)  # the person stood along +y
-    assert phases.facing["box"][1] > 0.95  # and, seen from the box, nearly so
+    # The side each object showed the hand: the hand came in from the cube's -y (the camera, along +y,
+    # filmed from across it); the robot's arm will come from its base, so that side is turned to it.
+    assert np.allclose(phases.facing["cube"], [0.0, -1.0], atol=1e-6)
+    assert np.allclose(phases.facing["box"], np.array([-0.25, -0.15]) / np.hypot(0.25, 0.15), atol=1e-6)
     assert np.allclose(np.ptp(phases.clouds["box"], axis=0), 0.20)  # own frame: centred on its origin
     assert abs(phases.clouds["box"][:, :2].mean(axis=0)).max() < 1e-9
+
+
+def test_a_hand_starting_over_the_object_leaves_the_camera_to_tell_its_facing(demo):
+    """A hand that starts right above the cube shows no side of it: the person's camera does (+y)."""
+    G = demo.T_obj_gripper.copy()
+    G[0, :3, 3] = [0.0, -0.02, 0.25]
+    phases = demo_phases(replace(demo, T_obj_gripper=G))
+    assert np.allclose(phases.facing["cube"], [0.0, 1.0], atol=1e-6)
 
 
 def test_episode_is_the_demo_in_each_reference_frame(demo):
@@ -83,7 +93,7 @@ def test_episodes_keep_to_the_robots_pace_along_the_demos_path(demo):
     assert np.linalg.norm(fast_ep.action[:, :3], axis=1).max() > config.max_speed  # the demo was faster
     assert len(slow_ep.state) > len(fast_ep.state)
     slow = slow_ep.T_world_ee[:, :3, 3]
-    for p in fast_ep.T_world_ee[:, :3, 3]:
+    for p in fast_ep.T_world_ee[fast_ep.demo_start:, :3, 3]:  # (the approach to it takes as long as its turn)
         assert np.linalg.norm(slow - p, axis=1).min() < 1e-9
     assert list(np.unique(slow_ep.phase)) == list(np.unique(fast_ep.phase))
 

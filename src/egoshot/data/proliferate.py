@@ -5,7 +5,7 @@ relative to one **reference object**: the object it is about to close on; while 
 object, the object it puts it down on (the nearest one at the release); a fixed object it pulls or
 turns stays the reference.  In its reference frame a phase's trajectory does not depend on where the
 objects stand, so a new episode places the objects anew -- the first one in front of the robot,
-turned to face it as it faced the person, the others swung around it, moved and turned (the robot's
+turned to show it the side the person's hand came from, the others swung around it, moved and turned (the robot's
 world may turn them any way) -- scales them, and rebuilds the world trajectory phase by phase: each
 phase mapped through its reference's new pose, blended from where its first event happens over its
 first half, after an approach from the robot's start pose; closes on portable objects are bent onto
@@ -35,6 +35,7 @@ COARSE_DT = 0.5  # s: one coarse action; the fine controller (and the robot's co
 CARRIED = 0.03  # m: an object that moved this much while gripped was carried
 TIP_BELOW, TABLE_GAP = 0.007, 0.003  # m: where fingertips closing from above go (see robot_grasp)
 FINGER_HALF_WIDTH = 0.01  # m: the pads' half width (sim/robot.py): points this near the jaws' plane lie between them
+FACING_FROM = 0.05  # m: a hand starting this far out (table plane) from an object shows the side it came from
 STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gripper closed (1), progress (1)
 
 
@@ -45,7 +46,7 @@ class ProliferationConfig:
     scale: tuple[float, float] = (0.9, 1.1)  # uniform object scale
     distance: tuple[float, float] = (0.45, 0.70)  # m: the first reference object's distance from the robot base
     bearing: float = np.radians(20)  # rad: its direction from the base, about +x
-    facing: float = np.radians(25)  # rad: its turn away from facing the robot as it faced the person
+    facing: float = np.radians(25)  # rad: its turn away from showing the robot the side the hand came from
     around: float = np.pi  # rad: each other object's place swung about the first one by up to this,
     spread: tuple[float, float] = (0.5, 1.25)  # its distance from the first one scaled by this,
     turn: float = np.pi  # rad: and the object turned about the table normal by up to this
@@ -98,7 +99,7 @@ class DemoPhases:
     phase: np.ndarray  # (S,) int
     T_first_other: dict[str, np.ndarray] = field(default_factory=dict)  # demo place of each object, frame of
     #                                                                    references[0], at the first sample
-    facing: dict[str, np.ndarray] = field(default_factory=dict)  # per object, unit (x, y): toward the person,
+    facing: dict[str, np.ndarray] = field(default_factory=dict)  # per object, unit (x, y): toward the hand's start,
     #                                                              in its own frame
 
     @property
@@ -200,6 +201,13 @@ def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases
             T_o_cam = np.linalg.inv(demo.T_cam_obj[ref] @ T_main[o][ref])
             if np.linalg.norm(T_o_cam[:2, 3]) > 1e-6:
                 facing[o] = T_o_cam[:2, 3] / np.linalg.norm(T_o_cam[:2, 3])
+    # Better, where the hand starts out to one side of it: the side the hand came from (the robot's arm
+    # comes from its base; the camera on a person's head may look from well off that side: 54 deg on
+    # pull-drawer's demo, which turned the cabinet's front that far from the robot in training).
+    for o in demo.objects:
+        start = (np.linalg.inv(T_main[o][frames[0]]) @ G[0])[:2, 3] - clouds[o][:, :2].mean(axis=0)
+        if np.linalg.norm(start) > FACING_FROM:
+            facing[o] = start / np.linalg.norm(start)
     others = {o: T_main[o][frames][idx] for o in demo.objects}
     return DemoPhases(references=refs, clouds=clouds, T_obj_gripper=G[idx], T_obj_other=others, closed=closed[idx],
                       phase=phase[idx], T_first_other=T_first, facing=facing)
@@ -388,7 +396,7 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     d, bearing = rng.uniform(*config.distance), rng.uniform(-config.bearing, config.bearing)
 
     centre = d * np.array([np.cos(bearing), np.sin(bearing), 0.0])
-    # Turn r0 so that its direction toward the person points at the robot's base (+- facing).
+    # Turn r0 so that its side toward the hand's start faces the robot's base (+- facing).
     to_base = np.arctan2(-centre[1], -centre[0])
     f = phases.facing[r0]
     T_world = {r0: _yaw(to_base - np.arctan2(f[1], f[0]) + rng.uniform(-config.facing, config.facing), centre)}
@@ -424,7 +432,11 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     T_ee, source = _retime(T_ee, config.max_speed * config.dt, config.max_angular_speed * config.dt)
     start = geo.make_T(np.diag([1.0, -1.0, -1.0]),
                        np.asarray(config.start) + rng.uniform(-config.start_jitter, config.start_jitter, 3))
-    n_app = max(2, int(np.ceil(np.linalg.norm(T_ee[0, :3, 3] - start[:3, 3]) / config.approach_speed / config.dt)))
+    # As many steps as the move at approach_speed takes, and as the turn does within the arm's angular
+    # limit (the cosine profile peaks at pi/2 times its mean).
+    turn = np.linalg.norm(geo.matrix_to_axis_angle(T_ee[0, :3, :3] @ start[:3, :3].T))
+    n_app = max(2, int(np.ceil(np.linalg.norm(T_ee[0, :3, 3] - start[:3, 3]) / config.approach_speed / config.dt)),
+                int(np.ceil(np.pi / 2 * turn / config.max_angular_speed / config.dt)))
     T_ee = np.concatenate([_approach(start, T_ee[0], n_app), T_ee])
     phase = np.concatenate([np.zeros(n_app, int), phases.phase[kept[source]]])
     closed = np.concatenate([np.zeros(n_app, bool), phases.closed[kept[source]]])

@@ -39,7 +39,7 @@ class Bundle:
     policy: DiffusionPolicy
     references: list[str]  # per phase: the object the gripper moves relative to
     clouds: dict[str, np.ndarray]  # name -> (P, 3) in its own frame
-    facing: dict[str, np.ndarray] = field(default_factory=dict)  # name -> unit (x, y) toward the person
+    facing: dict[str, np.ndarray] = field(default_factory=dict)  # name -> unit (x, y) toward the hand's start
     keyposes: list[np.ndarray] = field(default_factory=list)  # per event: the gripper's pose then, in the
     #                                                            frame of the phase it ends (references[k])
     coarse_dt: float = COARSE_DT
