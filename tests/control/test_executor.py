@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from egoshot import geometry as geo
-from egoshot.control.executor import KEY_NEAR, KEY_ON, PRE_GRASP, CoarseExecutor, observe_objects
+from egoshot.control.executor import (KEY_NEAR, KEY_ON, PRE_GRASP, STALL_GAIN, STALL_STEPS, CoarseExecutor,
+                                      observe_objects)
 from egoshot.perception.registration import register_upright
 from egoshot.policies.bundle import Bundle
 from egoshot.policies.diffusion.configuration import DiffusionConfig
@@ -140,7 +141,7 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     ex = CoarseExecutor(bundle)
     ex.T_world = {n: np.eye(4) for n in bundle.clouds}
     ex.clouds = {n: torch.from_numpy(c.astype(np.float32)) for n, c in bundle.clouds.items()}
-    ex.phase, ex.closed, ex.servo, ex.still = 0, False, 0, 0
+    ex.phase, ex.closed, ex.servo, ex.still, ex.gaps = 0, False, 0, 0, []
     key = ex._keypose()
     assert np.allclose(key[:3, 3], bundle.keyposes[0][:3, 3], atol=0.021) and abs(key[2, 1]) < 1e-9  # level jaws
     ee = {"T": key @ geo.make_T(p=[0.0, 0.0, -0.5 * KEY_NEAR])}  # within KEY_NEAR, not yet reached
@@ -151,7 +152,7 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     assert ex._at_keyframe(np.eye(4)) and not ex.closed
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 0.5 * KEY_ON])  # arrived
     assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
-    ex.phase, ex.closed, ex.servo, ex.still = 0, False, 0, 0
+    ex.phase, ex.closed, ex.servo, ex.still, ex.gaps = 0, False, 0, 0, []
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_NEAR])  # too far: the request is not granted
     assert not ex._at_keyframe(np.eye(4)) and not ex.closed
@@ -164,6 +165,28 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     assert ex._at_keyframe(np.eye(4)) and np.allclose(ex.target, key) and not ex.closed
     ee["T"] = key
     assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
+
+
+def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_demo):
+    """Within KEY_NEAR, a policy that keeps closing in is left to it; one that stops (STALL_STEPS coarse
+    steps gaining under STALL_GAIN) without asking for the event is taken onto the pose."""
+    bundle = _tiny_bundle(pick_and_place_demo)
+    ex = CoarseExecutor(bundle)
+    ex.T_world = {n: np.eye(4) for n in bundle.clouds}
+    ex.clouds = {n: torch.from_numpy(c.astype(np.float32)) for n, c in bundle.clouds.items()}
+    ex.phase, ex.closed, ex.servo, ex.still, ex.gaps = 0, False, 0, 0, []
+    key = ex._keypose()
+    ee = {"T": key}
+    ex.env = SimpleNamespace(ee_T=lambda: ee["T"])
+    ex.queue = [np.zeros(7)]  # the policy keeps the gripper open: it does not ask
+    for k in range(STALL_STEPS + 2):  # closing in, 2 STALL_GAIN a step
+        ee["T"] = key @ geo.make_T(p=[0.0, 0.0, -0.9 * KEY_NEAR + 2 * STALL_GAIN * k])
+        assert not ex._at_keyframe(np.eye(4))
+    for _ in range(STALL_STEPS - 1):  # hovering: not yet STALL_STEPS steps of it
+        assert not ex._at_keyframe(np.eye(4))
+    assert ex._at_keyframe(np.eye(4)) and ex.servo == 1 and not ex.closed
+    ex._event(True)  # the next phase starts its own count
+    assert ex.gaps == []
 
 
 def test_nan_prediction_holds_the_arm(pick_and_place_demo):

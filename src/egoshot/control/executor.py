@@ -11,10 +11,10 @@ target (the current pose moved by v dt, w dt in the reference frame), which ``Ar
 the robot's control rate, within the safety limits.
 
 The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
-of the event's pose in the reference frame, when the policy asks for the event (or within
-KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON; to a close, down its approach
-line) and the gripper closes or opens there.  With ``keyframes=False`` (the ablation) the policy's own
-gripper command decides.
+of the event's pose in the reference frame, when the policy asks for the event or has stopped closing
+in on it (or within KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON; to a close,
+down its approach line) and the gripper closes or opens there.  With ``keyframes=False`` (the
+ablation) the policy's own gripper command decides.
 """
 
 from __future__ import annotations
@@ -37,14 +37,18 @@ CAMERAS = ("front", "side")
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
 KEY_NEAR, KEY_REACHED = 0.12, 0.01  # m: from a keyframe's pose, where an event may, and will, happen
 KEY_ON = 0.003  # m: on the pose: the gripper acts (a 1 cm miss pinches a grape at the pads' edge)
+# A policy that has stopped closing in on a keyframe's pose within KEY_NEAR -- by under STALL_GAIN over
+# STALL_STEPS coarse steps -- is hovering by it (pull-drawer's carry: 7-11 cm over the drawer for 14
+# steps, the open request never coming): the event is due, so the arm goes onto the pose.
+STALL_STEPS, STALL_GAIN = 3, 0.01
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose (and as many more to its pre-grasp)
 PRE_GRASP = 0.05  # m: back along the approach from a close's pose, where the arm lines up first
 DWELL = 1  # coarse steps still after each gripper event, for the gripper to act
-# rad: the first phase's object shows the robot the side it showed the person (proliferation placed it
-# so), within a half turn: its fits that face away are wrong ones of a near-square footprint
-# (pull-drawer's cabinet: 7 of 50 scenes fitted 90 deg off, 112-121 deg from facing the robot and its
-# handle 29 cm from the real one; the right fits, 29-64 deg: the person stood off to one side).
-FACING_WITHIN = np.radians(90)
+# rad: the first phase's object shows the robot the side it showed the hand, turned by up to
+# ProliferationConfig.facing (25 deg): its fits turned further than this are wrong ones of a near-square
+# footprint (pull-drawer's cabinet: 7 of 50 scenes fitted 90 deg off, the handle 29 cm from the real one;
+# 0 of 50 within 45 deg, 1 within 60), and turns the policy never saw.
+FACING_WITHIN = np.radians(45)
 
 
 def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
@@ -85,7 +89,7 @@ class CoarseExecutor:
         free = list(range(len(clusters)))
         for name in self.bundle.references_by_size():
             model = self.bundle.clouds[name]
-            # The first phase's object was placed facing the robot as it faced the person (proliferation).
+            # The first phase's object was placed showing the robot the side the hand came from (proliferation).
             within = FACING_WITHIN if name == self.bundle.references[0] else None
             best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base, within), c)
                         for c in free if _similar_size(model, clusters[c])), key=lambda rc: rc[0].score, default=None)
@@ -111,6 +115,7 @@ class CoarseExecutor:
         self.tick = 0
         self.servo = 0  # coarse steps spent going onto a keyframe's pose
         self.pre_steps = 0  # of them, lining up over it first (``_servo_target``)
+        self.gaps: list[float] = []  # this phase's distance to its keyframe's pose, per coarse step
         self.still = 0  # coarse steps left to stay still while the gripper acts
         self.nan_plans = 0  # predictions refused for NaN
         self.target = env.ee_T()
@@ -184,7 +189,9 @@ class CoarseExecutor:
                 self._event(not self.closed)
             return True
         asks = bool(self.queue) and bool(self.queue[0][6] > 0.5) != self.closed
-        if gap < KEY_REACHED or (asks and gap < KEY_NEAR):
+        self.gaps.append(gap)
+        stalled = len(self.gaps) > STALL_STEPS and self.gaps[-1 - STALL_STEPS] - gap < STALL_GAIN
+        if gap < KEY_REACHED or ((asks or stalled) and gap < KEY_NEAR):
             self.servo, self.pre_steps = 1, 0
             self.target = self._servo_target(key)
             return True
@@ -214,6 +221,7 @@ class CoarseExecutor:
         """The gripper acts: the next phase, with its own reference frame, so plan afresh."""
         self.closed, self.phase = closed, self.phase + 1
         self.queue.clear()
+        self.gaps = []
         self.still = DWELL
 
     # -- the fine schedule -------------------------------------------------------------------------
