@@ -83,6 +83,20 @@ def test_weights_are_a_softmax_of_cosine_similarities():
     assert w.sum().item() == pytest.approx(1.0) and int(torch.argmax(w)) == 0
 
 
+def test_a_member_with_several_prototypes_is_as_near_as_its_nearest():
+    """The egocentric member learnt each demo object: a cloud like any one of them is near it, however
+    unlike each other they are (their mean would be near neither)."""
+    protos = torch.tensor([[1.0, 0.6], [1.0, 0.0], [0.0, 1.0]])  # member 0: one; member 1: two
+    owners = torch.tensor([0, 1, 1])
+    for observed in (torch.tensor([1.0, 0.05]), torch.tensor([0.05, 1.0])):
+        cos = F.cosine_similarity(protos, observed[None], dim=-1)
+        nearest = torch.stack([cos[0], cos[1:].max()])
+        w = bagging_weights(observed, protos, 0.1, owners)
+        assert torch.allclose(w, torch.softmax(nearest / 0.1, dim=0)) and w[1] > 0.5
+    mean = F.normalize(protos[1:].mean(dim=0), dim=0)  # the old one-per-member prototype: member 0 wins
+    assert bagging_weights(torch.tensor([1.0, 0.05]), torch.stack([protos[0], mean]), 0.1)[0] > 0.5
+
+
 def test_composition_is_a_weighted_vector_sum_with_the_top_members_rotation():
     actions = torch.zeros(2, 4, 7)
     actions[0, :, :3] = torch.tensor([0.1, 0.0, 0.0])

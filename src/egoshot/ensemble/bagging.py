@@ -1,13 +1,16 @@
 """Contrastive morphology bagging: M diffusion policies' coarse actions mixed by how alike the observed
 object is to each policy's objects (the core paper's section 4.2 and appendix "Ensemble Weight").
 
-Each member has a stored morphology prototype: the unit embedding of the objects it learnt from.
-At every coarse step the observed object is embedded and the weights are the softmax of its cosine
-similarities to the prototypes, over the encoder's contrastive temperature (the scale at which the
-encoder was trained to tell objects apart; at temperature 1 cosines in [-1, 1] would give near-equal
-weights).  The members' linear velocities, directional vectors, are added weighted (the
-parallelogram rule); the rotation and the gripper command come from the highest-weighted member.
-All members predict in one batched call (``PolicyBatch``).
+Each member has stored morphology prototypes: unit embeddings of the objects it learnt from -- a
+pretrained member one, the mean over its many primitive objects; the egocentric member one per demo
+object, since it learnt each (a mean of pull-drawer's cabinet and part matched neither: the part
+weighed 0.81 to the pick-place member, 0.12 to the policy trained on it, and the pick-place member
+then drove the part's phases).  At every coarse step the observed object is embedded and the weights
+are the softmax of its cosine similarity to each member's nearest prototype, over the encoder's
+contrastive temperature (the scale at which the encoder was trained to tell objects apart; at
+temperature 1 cosines in [-1, 1] would give near-equal weights).  The members' linear velocities,
+directional vectors, are added weighted (the parallelogram rule); the rotation and the gripper
+command come from the highest-weighted member.  All members predict in one batched call (``PolicyBatch``).
 """
 
 from __future__ import annotations
@@ -21,9 +24,14 @@ from egoshot.policies.batched import PolicyBatch
 from egoshot.policies.diffusion.modeling import DiffusionPolicy
 
 
-def bagging_weights(observed: torch.Tensor, prototypes: torch.Tensor, temperature: float) -> torch.Tensor:
-    """(M,) softmax of the cosine similarities of ``observed`` (D,) to each of ``prototypes`` (M, D)."""
-    return torch.softmax(F.cosine_similarity(prototypes, observed[None], dim=-1) / temperature, dim=0)
+def bagging_weights(observed: torch.Tensor, prototypes: torch.Tensor, temperature: float,
+                    owners: torch.Tensor | None = None) -> torch.Tensor:
+    """(M,) softmax over the M members of the cosine similarity of ``observed`` (D,) to each member's
+    nearest prototype; ``prototypes`` (P, D), ``owners`` (P,) the member of each (default: one each)."""
+    cos = F.cosine_similarity(prototypes, observed[None], dim=-1)
+    if owners is not None:
+        cos = torch.full((int(owners.max()) + 1,), -1.0).scatter_reduce(0, owners, cos, "amax")
+    return torch.softmax(cos / temperature, dim=0)
 
 
 def compose(actions: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -39,9 +47,11 @@ class Ensemble:
     executor drives it as it drives one policy; ``last_weights`` keeps the latest step's weights."""
 
     def __init__(self, policies: list[DiffusionPolicy], prototypes: torch.Tensor, encoder: MorphologyEncoder,
-                 names: list[str] | None = None):
-        if len(policies) != len(prototypes):
-            raise ValueError(f"{len(policies)} policies but {len(prototypes)} prototypes")
+                 names: list[str] | None = None, owners: list[int] | None = None):
+        owners = list(range(len(prototypes))) if owners is None else list(owners)
+        if len(owners) != len(prototypes) or sorted(set(owners)) != list(range(len(policies))):
+            raise ValueError(f"{len(policies)} policies but prototypes of members {sorted(set(owners))}")
+        self.owners = torch.tensor(owners)
         self.batch = PolicyBatch(policies)
         self.config = self.batch.config
         self.prototypes = F.normalize(torch.as_tensor(prototypes, dtype=torch.float32), dim=-1)
@@ -51,7 +61,7 @@ class Ensemble:
 
     def weights(self, cloud: np.ndarray | torch.Tensor) -> torch.Tensor:
         observed = self.encoder.embed(np.asarray(cloud, dtype=np.float32))[0]
-        return bagging_weights(observed, self.prototypes, self.encoder.config.temperature)
+        return bagging_weights(observed, self.prototypes, self.encoder.config.temperature, self.owners)
 
     @torch.no_grad()
     def predict_action(self, points: torch.Tensor, state: torch.Tensor,

@@ -51,17 +51,20 @@ def build_ensemble(bundle, bundle_path: str | Path, cache: Path | None = None,
     members[EGOCENTRIC], member_clouds[EGOCENTRIC] = bundle.policy, list(bundle.clouds.values())
     pool = [c for clouds in member_clouds.values() for c in clouds]
     encoder, losses = train_morphology(pool, morphology, progress=progress)
-    prototypes = torch.stack([_prototype(encoder, member_clouds[n]) for n in members])
+    # A pretrained member: one prototype, of its many primitive objects; the egocentric one: one per object.
+    groups_of = {n: [[c] for c in member_clouds[n]] if n == EGOCENTRIC else [member_clouds[n]] for n in members}
+    owners = [m for m, n in enumerate(members) for _ in groups_of[n]]
+    prototypes = torch.stack([_prototype(encoder, g) for n in members for g in groups_of[n]])
     with atomic_folder(Path(bundle_path) / FOLDER, force=True) as tmp:
         encoder.save(tmp / "morphology")
         for name, policy in members.items():
             if name != EGOCENTRIC:
                 policy.save(tmp / "members" / name)
         (tmp / "ensemble.json").write_text(json.dumps({
-            "members": list(members), "prototypes": prototypes.tolist(),
+            "members": list(members), "prototypes": prototypes.tolist(), "owners": owners,
             "morphology_loss": [losses[0], losses[-1]], "objects": {n: len(c) for n, c in member_clouds.items()}},
             indent=2))
-    return Ensemble(list(members.values()), prototypes, encoder, names=list(members))
+    return Ensemble(list(members.values()), prototypes, encoder, names=list(members), owners=owners)
 
 
 def load_ensemble(bundle, bundle_path: str | Path) -> Ensemble:
@@ -72,8 +75,8 @@ def load_ensemble(bundle, bundle_path: str | Path) -> Ensemble:
         doc = json.loads((folder / "ensemble.json").read_text())
         policies = [bundle.policy if n == EGOCENTRIC else DiffusionPolicy.load(folder / "members" / n)
                     for n in doc["members"]]
-        prototypes = torch.tensor(doc["prototypes"])
+        return Ensemble(policies, torch.tensor(doc["prototypes"]), MorphologyEncoder.load(folder / "morphology"),
+                        names=doc["members"], owners=doc.get("owners"))
     except (ValueError, KeyError, OSError) as e:
         raise UserError(f"{folder} is a corrupt ensemble ({e}): delete it, and `egoshot run` on that run "
                         "folder builds it again") from None
-    return Ensemble(policies, prototypes, MorphologyEncoder.load(folder / "morphology"), names=doc["members"])
