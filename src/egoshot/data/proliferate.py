@@ -44,7 +44,9 @@ class ProliferationConfig:
     episodes: int = 200
     dt: float = COARSE_DT
     scale: tuple[float, float] = (0.9, 1.1)  # uniform object scale
-    distance: tuple[float, float] = (0.45, 0.70)  # m: the first reference object's distance from the robot base
+    # m: the first reference object's distance from the robot base, out to the executor's workspace edge
+    # (0.8 m; pull-drawer's cabinet stands at 0.72-0.78: to 0.70, its carry was never trained from there)
+    distance: tuple[float, float] = (0.45, 0.80)
     bearing: float = np.radians(20)  # rad: its direction from the base, about +x
     facing: float = np.radians(25)  # rad: its turn away from showing the robot the side the hand came from
     around: float = np.pi  # rad: each other object's place swung about the first one by up to this,
