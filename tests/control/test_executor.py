@@ -134,14 +134,20 @@ def test_fine_offsets_stay_inside_the_sphere_around_the_coarse_target(grape_env,
     assert max(gaps) <= SPHERE + 1e-9 and max(gaps) > 0.5 * SPHERE
 
 
-def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
-    """Near the event's pose the executor goes onto it, then closes there and moves to the next phase;
-    far from it, nothing happens even if the policy asks."""
-    bundle = _tiny_bundle(pick_and_place_demo)
+def _at_first_phase(demo):
+    """A tiny bundle's executor at its first phase, every object at the world origin (no env)."""
+    bundle = _tiny_bundle(demo)
     ex = CoarseExecutor(bundle)
     ex.T_world = {n: np.eye(4) for n in bundle.clouds}
     ex.clouds = {n: torch.from_numpy(c.astype(np.float32)) for n, c in bundle.clouds.items()}
     ex.phase, ex.closed, ex.servo, ex.still, ex.gaps = 0, False, 0, 0, []
+    return bundle, ex
+
+
+def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
+    """Near the event's pose the executor goes onto it, then closes there and moves to the next phase;
+    far from it, nothing happens even if the policy asks."""
+    bundle, ex = _at_first_phase(pick_and_place_demo)
     key = ex._keypose()
     assert np.allclose(key[:3, 3], bundle.keyposes[0][:3, 3], atol=0.021) and abs(key[2, 1]) < 1e-9  # level jaws
     ee = {"T": key @ geo.make_T(p=[0.0, 0.0, -0.5 * KEY_NEAR])}  # within KEY_NEAR, not yet reached
@@ -170,11 +176,7 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
 def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_demo):
     """Within KEY_NEAR, a policy that keeps closing in is left to it; one that stops (STALL_STEPS coarse
     steps gaining under STALL_GAIN) without asking for the event is taken onto the pose."""
-    bundle = _tiny_bundle(pick_and_place_demo)
-    ex = CoarseExecutor(bundle)
-    ex.T_world = {n: np.eye(4) for n in bundle.clouds}
-    ex.clouds = {n: torch.from_numpy(c.astype(np.float32)) for n, c in bundle.clouds.items()}
-    ex.phase, ex.closed, ex.servo, ex.still, ex.gaps = 0, False, 0, 0, []
+    _, ex = _at_first_phase(pick_and_place_demo)
     key = ex._keypose()
     ee = {"T": key}
     ex.env = SimpleNamespace(ee_T=lambda: ee["T"])

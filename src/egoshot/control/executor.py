@@ -89,7 +89,7 @@ class CoarseExecutor:
         free = list(range(len(clusters)))
         for name in self.bundle.references_by_size():
             model = self.bundle.clouds[name]
-            # The first phase's object was placed showing the robot the side the hand came from (proliferation).
+            # Proliferation placed the first phase's object showing the robot the side the hand came from.
             within = FACING_WITHIN if name == self.bundle.references[0] else None
             best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base, within), c)
                         for c in free if _similar_size(model, clusters[c])), key=lambda rc: rc[0].score, default=None)

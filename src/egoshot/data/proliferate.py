@@ -5,8 +5,8 @@ relative to one **reference object**: the object it is about to close on; while 
 object, the object it puts it down on (the nearest one at the release); a fixed object it pulls or
 turns stays the reference.  In its reference frame a phase's trajectory does not depend on where the
 objects stand, so a new episode places the objects anew -- the first one in front of the robot,
-turned to show it the side the person's hand came from, the others swung around it, moved and turned (the robot's
-world may turn them any way) -- scales them, and rebuilds the world trajectory phase by phase: each
+turned to show it the side the person's hand came from, the others swung around it, moved and turned
+(the robot's world may turn them any way) -- scales them, and rebuilds the world trajectory phase by phase: each
 phase mapped through its reference's new pose, blended from where its first event happens over its
 first half, after an approach from the robot's start pose; closes on portable objects are bent onto
 the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace.  Episodes out of
@@ -101,8 +101,8 @@ class DemoPhases:
     phase: np.ndarray  # (S,) int
     T_first_other: dict[str, np.ndarray] = field(default_factory=dict)  # demo place of each object, frame of
     #                                                                    references[0], at the first sample
-    facing: dict[str, np.ndarray] = field(default_factory=dict)  # per object, unit (x, y): toward the hand's start,
-    #                                                              in its own frame
+    facing: dict[str, np.ndarray] = field(default_factory=dict)  # per object, unit (x, y): toward the
+    #                                                              hand's start, in its own frame
 
     @property
     def n_events(self) -> int:
