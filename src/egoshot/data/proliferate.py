@@ -6,10 +6,10 @@ object, the object it puts it down on (the nearest one at the release); a fixed 
 turns stays the reference.  In its reference frame a phase's trajectory does not depend on where the
 objects stand, so a new episode places the objects anew -- the first one in front of the robot,
 turned to show it the side the person's hand came from, the others swung around it, moved and turned
-(the robot's world may turn them any way) -- scales them, and rebuilds the world trajectory phase by phase: each
-phase mapped through its reference's new pose, blended from where its first event happens over its
-first half, after an approach from the robot's start pose; closes on portable objects are bent onto
-the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace.  Episodes out of
+(the robot's world may turn them any way) -- scales them, and rebuilds the world trajectory phase by
+phase: each phase mapped through its reference's new pose, blended from where its first event happens
+over its first half, after an approach from the robot's start pose; closes on portable objects are
+bent onto the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace.  Episodes out of
 reach or through the table are dropped.  Each episode also gives recovery episodes: from a random
 step on, knocked off its path and brought back (``recovery_episode``), so the policy learns to return
 to the path, not only to replay it.
@@ -196,20 +196,18 @@ def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases
     idx = np.concatenate([[i] * (1 + dwell * (i > 0 and phase[i] != phase[i - 1])) for i in range(len(times))])
     first = frames[0]
     T_first = {o: np.linalg.inv(T_main[refs[0]][first]) @ T_main[o][first] for o in demo.objects}
-    facing = {o: np.array([1.0, 0.0]) for o in demo.objects}
+    # Each object's side toward the hand's start, where the hand starts out to one side of it (the robot's
+    # arm comes from its base; the camera on a person's head may look from well off that side: 54 deg on
+    # pull-drawer's demo, which turned the cabinet's front that far from the robot in training); else
+    # toward the person's camera; else +x.
     ref = int(demo.meta.get("reference_frame", demo.frames[0]))
-    if np.isfinite(demo.T_cam_obj[ref]).all():  # the person's camera, seen from each object
-        for o in demo.objects:
-            T_o_cam = np.linalg.inv(demo.T_cam_obj[ref] @ T_main[o][ref])
-            if np.linalg.norm(T_o_cam[:2, 3]) > 1e-6:
-                facing[o] = T_o_cam[:2, 3] / np.linalg.norm(T_o_cam[:2, 3])
-    # Better, where the hand starts out to one side of it: the side the hand came from (the robot's arm
-    # comes from its base; the camera on a person's head may look from well off that side: 54 deg on
-    # pull-drawer's demo, which turned the cabinet's front that far from the robot in training).
+    camera_seen = np.isfinite(demo.T_cam_obj[ref]).all()
+    facing = {}
     for o in demo.objects:
-        start = (np.linalg.inv(T_main[o][frames[0]]) @ G[0])[:2, 3] - clouds[o][:, :2].mean(axis=0)
-        if np.linalg.norm(start) > FACING_FROM:
-            facing[o] = start / np.linalg.norm(start)
+        side = (np.linalg.inv(T_main[o][frames[0]]) @ G[0])[:2, 3] - clouds[o][:, :2].mean(axis=0)
+        if np.linalg.norm(side) <= FACING_FROM:
+            side = np.linalg.inv(demo.T_cam_obj[ref] @ T_main[o][ref])[:2, 3] if camera_seen else np.zeros(2)
+        facing[o] = side / np.linalg.norm(side) if np.linalg.norm(side) > 1e-6 else np.array([1.0, 0.0])
     others = {o: T_main[o][frames][idx] for o in demo.objects}
     return DemoPhases(references=refs, clouds=clouds, T_obj_gripper=G[idx], T_obj_other=others, closed=closed[idx],
                       phase=phase[idx], T_first_other=T_first, facing=facing)
