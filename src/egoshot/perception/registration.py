@@ -81,10 +81,7 @@ def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray
             o = 0.5 * (obs_pts.min(axis=0) + obs_pts.max(axis=0))
             T = geo.make_T(R, [*(o[:2] - (R @ c)[:2]), T[2, 3]])
         elif ambiguous:  # several turns fit: the one facing ``toward``
-            def faces(U):
-                d = U[:2, :2] @ np.asarray(facing, float)
-                return d @ (np.asarray(toward, float)[:2] - U[:2, 3])
-            score, T = max(ties, key=lambda c: faces(c[1]))
+            score, T = min(ties, key=lambda c: _facing_angle(c[1], facing, toward))
     return Registration(T_world_obj=T, score=float(score), ambiguous=bool(ambiguous))
 
 
