@@ -125,6 +125,7 @@ def train_fine(task_env, executor, config: FineConfig = FineConfig(), progress: 
     """SAC on ``FineEnv(task_env, executor)``; the task's episodes start at seed ``config.train_seed``."""
     import torch
     from stable_baselines3 import SAC
+    from stable_baselines3.common.logger import Logger
 
     env = FineEnv(task_env, executor, config.reward)
     env.reset(seed=config.train_seed)
@@ -132,6 +133,7 @@ def train_fine(task_env, executor, config: FineConfig = FineConfig(), progress: 
     model = SAC("MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
                 learning_starts=config.learning_starts, batch_size=config.batch_size, gamma=config.gamma,
                 policy_kwargs={"net_arch": list(config.net_arch)}, seed=config.seed, device="cpu", verbose=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))  # its default leaves an SB3-<time> folder in /tmp
     model.learn(total_timesteps=config.steps, callback=_progress(config.steps) if progress else None)
     return FineController(model, config)
 
