@@ -40,7 +40,7 @@ def test_episode_is_the_demo_in_each_reference_frame(demo):
     in its phase's reference frame is the demo's pose there, scaled; the state carries it, and the
     actions integrate to the next pose."""
     config = ProliferationConfig(around=0.0, spread=(1.0, 1.0), turn=0.0, dwell=0, max_speed=np.inf,
-                                 max_angular_speed=np.inf, join=np.inf, robot_grasps=False)
+                                 max_angular_speed=np.inf, speedup=1, join=np.inf, robot_grasps=False)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(0)
     episodes = [e for e in (make_episode(phases, config, rng) for _ in range(10)) if e is not None]
@@ -68,8 +68,8 @@ def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
     """With the box swung around the cube, moved and turned, each phase's second half
     is still exactly the demo's motion relative to its reference (the first half bends from where the
     previous phase ended)."""
-    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=np.inf, max_angular_speed=np.inf, join=np.inf,
-                                 robot_grasps=False)
+    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=np.inf, max_angular_speed=np.inf, speedup=1,
+                                 join=np.inf, robot_grasps=False)
     phases = demo_phases(demo, config.dt, config.dwell)
     rng = np.random.default_rng(1)
     ep = next(e for e in (make_episode(phases, config, rng) for _ in range(20)) if e is not None)
@@ -82,7 +82,8 @@ def test_nudged_objects_keep_the_demo_in_the_second_half_of_each_phase(demo):
 
 def test_episodes_keep_to_the_robots_pace_along_the_demos_path(demo):
     """Fast demo moves are split into steps the arm can follow; the path still passes every demo pose."""
-    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=0.1, max_angular_speed=0.5, approach_speed=0.05)
+    config = ProliferationConfig(dwell=0, scale=(1.0, 1.0), max_speed=0.1, max_angular_speed=0.5, approach_speed=0.05,
+                                 speedup=1)
     fast = replace(config, max_speed=np.inf, max_angular_speed=np.inf)
     phases = demo_phases(demo, config.dt, config.dwell)
     seed = next(i for i in range(50) if make_episode(phases, config, np.random.default_rng(i)) is not None)
@@ -96,6 +97,29 @@ def test_episodes_keep_to_the_robots_pace_along_the_demos_path(demo):
     for p in fast_ep.T_world_ee[fast_ep.demo_start:, :3, 3]:  # (the approach to it takes as long as its turn)
         assert np.linalg.norm(slow - p, axis=1).min() < 1e-9
     assert list(np.unique(slow_ep.phase)) == list(np.unique(fast_ep.phase))
+
+
+def test_where_the_person_was_slower_than_the_robot_it_goes_at_its_pace(demo):
+    """The demo filmed at an eighth of its speed (32 s) is slower than the robot's pace: run up to
+    ``speedup`` times faster (the first phase: the robot joins it near its end), never faster than the
+    pace, through the demo's own poses, to the same end, with its events and dwell."""
+    config = ProliferationConfig(dwell=1, scale=(1.0, 1.0), max_speed=0.1, max_angular_speed=0.5, speedup=2)
+    phases = demo_phases(replace(demo, fps=demo.fps / 8), config.dt, config.dwell)
+    seed = next(i for i in range(50) if make_episode(phases, config, np.random.default_rng(i)) is not None)
+    brisk = make_episode(phases, config, np.random.default_rng(seed))
+    slow = make_episode(phases, replace(config, speedup=1), np.random.default_rng(seed))  # the same draw
+    steps = [((brisk.phase == k).sum(), (slow.phase == k).sum()) for k in range(1, phases.n_events + 1)]
+    assert all(b < s for b, s in steps)  # (the carry's first half is bent onto the robot's grasp, at its pace)
+    assert steps[-1][0] <= steps[-1][1] // 2 + 1  # the retreat, as the person made it, twice as fast
+    assert np.linalg.norm(brisk.action[:, :3], axis=1).max() <= config.max_speed + 1e-6
+    assert np.allclose(brisk.T_world_ee[-1], slow.T_world_ee[-1])
+    last, ref = phases.n_events, phases.references[-1]
+    demo_poses = phases.T_ref_gripper[phases.phase == last][:, :3, 3]
+    for T in brisk.T_world_ee[brisk.phase == last]:  # (the last phase's reference, the box, stays put)
+        assert np.linalg.norm(demo_poses - (np.linalg.inv(brisk.T_world_obj[ref]) @ T)[:3, 3], axis=1).min() < 1e-9
+    g = brisk.action[:, 6]
+    switches = np.flatnonzero(np.diff(g) != 0) + 1
+    assert list(g[switches]) == [1.0, 0.0] and np.allclose(brisk.action[switches, :6], 0.0)
 
 
 def test_the_robot_joins_the_first_phase_near_its_end(demo):

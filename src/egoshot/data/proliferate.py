@@ -9,10 +9,11 @@ turned to show it the side the person's hand came from, the others swung around 
 (the robot's world may turn them any way) -- scales them, and rebuilds the world trajectory phase by
 phase: each phase mapped through its reference's new pose, blended from where its first event happens
 over its first half, after an approach from the robot's start pose; closes on portable objects are
-bent onto the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace.  Episodes out of
-reach or through the table are dropped.  Each episode also gives recovery episodes: from a random
-step on, knocked off its path and brought back (``recovery_episode``), so the policy learns to return
-to the path, not only to replay it.
+bent onto the robot's grasp (``robot_grasp``) and the whole is retimed to the robot's pace (faster moves
+split, slower stretches taken faster, through the demo's own poses).  Episodes out of reach or through
+the table are dropped.  Each episode also gives recovery episodes: from a random step on, knocked off
+its path and brought back (``recovery_episode``), so the policy learns to return to the path, not only
+to replay it.
 
 An episode is what a policy sees and does every coarse step (``COARSE_DT``): the reference object's
 cloud and the robot state in its frame (``state_vector``), and the directional action to the next step
@@ -63,6 +64,10 @@ class ProliferationConfig:
     # at 0.25 m/s, 1.5 rad/s); faster steps are split, so that every action is one the arm can follow.
     max_speed: float = 0.2  # m/s
     max_angular_speed: float = 1.0  # rad/s
+    # Where the person went slower than that, the robot goes up to this many times faster, to that pace
+    # (``_brisk``; 1: the person's time): pull-drawer's person took 12 s over the carry, half of it
+    # hovering over the drawer at 3-7 cm/s, and the trials' 40 s ran out.
+    speedup: int = 2
     dwell: int = 1  # coarse steps still at each gripper event, for the gripper to act
     robot_grasps: bool = True  # closes on portable objects bent onto ``robot_grasp``'s pose
     # Recovery episodes (``recovery_episode``): per episode, this many more, knocked off its path and back.
@@ -351,6 +356,20 @@ def _grasp_as_robot(T: np.ndarray, phases: DemoPhases, kept: np.ndarray, T_world
     return out
 
 
+def _brisk(T: np.ndarray, step: float, angle: float, most: int) -> np.ndarray:
+    """Indices of the poses T (S, 4, 4) that keep to the robot's pace where the person was slower: a pose
+    is skipped while the move from the last kept one to the next stays within ``step`` (m) and ``angle``
+    (rad) and spans at most ``most`` of the demo's steps.  The first and the last are kept: the path still
+    passes only demo poses."""
+    keep = [0]
+    for j in range(1, len(T) - 1):
+        a, b = T[keep[-1]], T[j + 1]
+        if (j + 1 - keep[-1] > most or np.linalg.norm(b[:3, 3] - a[:3, 3]) > step
+                or geo.rotation_distance(a[:3, :3], b[:3, :3]) > angle):
+            keep.append(j)
+    return np.array(keep + [len(T) - 1] if len(T) > 1 else keep)
+
+
 def _retime(T: np.ndarray, step: float, angle: float) -> tuple[np.ndarray, np.ndarray]:
     """Poses T (S, 4, 4) with every move longer than ``step`` (m) or turn wider than ``angle`` (rad) split
     into equal parts (positions linearly, rotations by slerp): the same path, no step faster.  Also,
@@ -414,10 +433,17 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
         T0 = phases.in_frame(phases.references[0], first)
         near = np.linalg.norm(T0[:, :3, 3] - T0[-1, :3, 3], axis=1) <= config.join
         first = first[int(np.argmax(near)):]  # from the first sample within ``join`` of the phase's end
+    kept = []  # the demo samples in parts, in order
     for k in range(phases.n_events + 1):
         idx = first if k == 0 else np.flatnonzero(phases.phase == k)
         if not len(idx):
             continue
+        still = 0 if k == 0 else config.dwell  # the event's sample and its dwell stay, as they are
+        moves = idx[still:]
+        idx = np.concatenate([idx[:still], moves[_brisk(phases.in_frame(phases.references[k], moves),
+                                                        config.max_speed * config.dt,
+                                                        config.max_angular_speed * config.dt, config.speedup)]])
+        kept.append(idx)
         T_ref = T_world[phases.references[k]]
         P = T_ref @ _scaled(phases.in_frame(phases.references[k], idx), s)
         if parts:  # the event that starts this phase happens where the previous phase's frame puts it
@@ -425,7 +451,7 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
             T_event = T_world[prev] @ _scaled(phases.in_frame(prev, [idx[0]])[0], s)
             P = _blend(P, T_event, P[0], max(1, len(idx) // 2))
         parts.append(P)
-    kept = np.concatenate([first, np.flatnonzero(phases.phase > 0)])  # the demo samples in parts, in order
+    kept = np.concatenate(kept)
     T_ee = np.concatenate(parts)
     if config.robot_grasps:
         T_ee = _grasp_as_robot(T_ee, phases, kept, T_world, s)
