@@ -173,6 +173,26 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
 
 
+def test_a_refused_event_drops_the_rest_of_the_plan(pick_and_place_demo):
+    """Asked for the close too far from its pose, the executor makes the step's move but not the close,
+    and plans afresh at the next step: the plan's later steps presuppose the close (pull-drawer's
+    policy, refused the drawer's release 35 deg off its pull, went on to back away with the tab still
+    in its fingers and pushed the drawer shut)."""
+    _, ex = _at_first_phase(pick_and_place_demo)
+    ee = {"T": ex._keypose() @ geo.make_T(p=[0.0, 0.0, -2 * KEY_NEAR])}
+    ex.env = SimpleNamespace(ee_T=lambda: ee["T"])
+    ex.history, ex.still = deque(maxlen=2), 0
+    ask = np.array([0.0, 0.0, -0.1, 0, 0, 0, 1.0])  # down, and close
+    ex.queue = deque([ask, np.array([0.0, 0.0, 0.1, 0, 0, 0, 1.0]), np.array([0.0, 0.2, 0.0, 0, 0, 0, 1.0])])
+    plans = []
+    ex._plan = lambda: (plans.append(1), ex.queue.append(np.zeros(7)))
+    ex._next_target()
+    assert not ex.closed and ex.phase == 0 and not ex.queue and not plans
+    assert np.allclose(ex.target[:3, 3], ee["T"][:3, 3] + [0.0, 0.0, -0.1 * ex.bundle.coarse_dt])
+    ex._next_target()
+    assert plans == [1]
+
+
 def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_demo):
     """Within KEY_NEAR, a policy that keeps closing in is left to it; one that stops (STALL_STEPS coarse
     steps gaining under STALL_GAIN) without asking for the event is taken onto the pose."""

@@ -13,7 +13,8 @@ the robot's control rate, within the safety limits.
 The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
 of the event's pose in the reference frame, when the policy asks for the event or has stopped closing
 in on it (or within KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON; to a close,
-down its approach line) and the gripper closes or opens there.  With ``keyframes=False`` (the
+down its approach line) and the gripper closes or opens there.  Asked farther away, the event is
+refused, and the rest of the plan, which presupposes it, is dropped.  With ``keyframes=False`` (the
 ablation) the policy's own gripper command decides.
 """
 
@@ -169,8 +170,11 @@ class CoarseExecutor:
         a = self.queue.popleft()
         T_ref_ee = np.linalg.inv(T_ref) @ self.env.ee_T()
         self.target = T_ref @ geo.integrate_twist(T_ref_ee, a[:3], a[3:6], self.bundle.coarse_dt)
-        if not self.keyframes and bool(a[6] > 0.5) != self.closed:
-            self._event(not self.closed)
+        if bool(a[6] > 0.5) != self.closed:
+            if not self.keyframes:
+                self._event(not self.closed)
+            else:  # refused, too far from the event's pose: the rest of the plan presupposes it, so plan afresh
+                self.queue.clear()
 
     def _at_keyframe(self, T_ref: np.ndarray) -> bool:
         """Keyframe supervision: near the demo's gripper event pose (in the reference object's frame),
