@@ -361,13 +361,15 @@ def _brisk(T: np.ndarray, step: float, angle: float, most: int) -> np.ndarray:
     is skipped while the move from the last kept one to the next stays within ``step`` (m) and ``angle``
     (rad) and spans at most ``most`` of the demo's steps.  The first and the last are kept: the path still
     passes only demo poses."""
+    if len(T) <= 2:
+        return np.arange(len(T))
     keep = [0]
     for j in range(1, len(T) - 1):
         a, b = T[keep[-1]], T[j + 1]
         if (j + 1 - keep[-1] > most or np.linalg.norm(b[:3, 3] - a[:3, 3]) > step
                 or geo.rotation_distance(a[:3, :3], b[:3, :3]) > angle):
             keep.append(j)
-    return np.array(keep + [len(T) - 1] if len(T) > 1 else keep)
+    return np.array(keep + [len(T) - 1])
 
 
 def _retime(T: np.ndarray, step: float, angle: float) -> tuple[np.ndarray, np.ndarray]:
@@ -438,14 +440,13 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
         idx = first if k == 0 else np.flatnonzero(phases.phase == k)
         if not len(idx):
             continue
+        in_ref = phases.in_frame(phases.references[k], idx)
         still = 0 if k == 0 else config.dwell  # the event's sample and its dwell stay, as they are
-        moves = idx[still:]
-        idx = np.concatenate([idx[:still], moves[_brisk(phases.in_frame(phases.references[k], moves),
-                                                        config.max_speed * config.dt,
-                                                        config.max_angular_speed * config.dt, config.speedup)]])
+        sel = np.concatenate([np.arange(still), still + _brisk(in_ref[still:], config.max_speed * config.dt,
+                                                               config.max_angular_speed * config.dt, config.speedup)])
+        idx = idx[sel]
         kept.append(idx)
-        T_ref = T_world[phases.references[k]]
-        P = T_ref @ _scaled(phases.in_frame(phases.references[k], idx), s)
+        P = T_world[phases.references[k]] @ _scaled(in_ref[sel], s)
         if parts:  # the event that starts this phase happens where the previous phase's frame puts it
             prev = phases.references[k - 1]
             T_event = T_world[prev] @ _scaled(phases.in_frame(prev, [idx[0]])[0], s)
