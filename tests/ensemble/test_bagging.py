@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from egoshot.ensemble.bagging import Ensemble, bagging_weights, compose
+from egoshot.ensemble.bagging import Ensemble, bagging_weights, compose, primitive_progress
 from egoshot.ensemble.morphology import MorphologyConfig, MorphologyEncoder, augment, nt_xent, train_morphology
 from egoshot.policies.diffusion.configuration import DiffusionConfig
 from egoshot.policies.diffusion.modeling import DiffusionPolicy
@@ -127,6 +127,37 @@ def test_ensemble_recomputes_the_weights_every_step():
         seen.append(ensemble.last_weights)
         assert torch.allclose(ensemble.last_weights, ensemble.weights(cloud))
     assert seen[0][0] > seen[0][1] and seen[1][1] > seen[1][0]  # each cloud favours its own prototype
+
+
+def test_a_primitive_member_sees_the_progress_of_the_primitive_the_phase_is():
+    """pull-drawer's five phases (four events): the task's progress 0, 0.25, 0.5, 0.75, 1 with the
+    gripper open, closed, open, closed, open reads, to a member that learnt two-event primitives,
+    before the grasp, holding, before the grasp, holding, done."""
+    state = torch.zeros(5, 11)
+    state[:, -2] = torch.tensor([0.0, 1.0, 0.0, 1.0, 0.0])
+    state[:, -1] = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0])
+    out = primitive_progress(state)
+    assert out[:, -1].tolist() == [0.0, 0.5, 0.0, 0.5, 1.0]
+    assert torch.equal(out[:, :-1], state[:, :-1]) and state[2, -1] == 0.5  # the rest, and the input, untouched
+
+
+def test_ensemble_gives_only_its_primitive_members_their_primitives_progress():
+    torch.manual_seed(0)
+    config = DiffusionConfig(down_dims=(16, 32), n_points=64)
+    policies = [DiffusionPolicy(config) for _ in range(2)]
+    for p in policies:
+        p.fit_normalizers(torch.rand(10, 3), torch.rand(10, config.state_dim), torch.rand(10, 7))
+    encoder = MorphologyEncoder(MorphologyConfig(n_points=64))
+    cloud = shape_cloud("box", 0.05, np.random.default_rng(0), 64)
+    ensemble = Ensemble(policies, encoder.embed([cloud, cloud]), encoder, primitive=[True, False])
+    seen = []
+    ensemble.batch.predict_action = lambda points, states, generator=None: seen.append(states) or torch.zeros(
+        2, 1, config.horizon, 7)
+    state = torch.zeros(1, 2, config.state_dim)
+    state[..., -1] = 0.5  # the task half done, the gripper open: before the primitive's grasp
+    ensemble.predict_action(torch.from_numpy(cloud)[None, None].expand(1, 2, -1, -1), state)
+    assert seen[0].shape == (2, 1, 2, config.state_dim)
+    assert torch.all(seen[0][0, ..., -1] == 0.0) and torch.all(seen[0][1, ..., -1] == 0.5)
 
 
 def test_ensemble_saves_inside_the_bundle_and_loads(tmp_path, pick_and_place_demo):

@@ -11,6 +11,12 @@ contrastive temperature (the scale at which the encoder was trained to tell obje
 temperature 1 cosines in [-1, 1] would give near-equal weights).  The members' linear velocities,
 directional vectors, are added weighted (the parallelogram rule); the rotation and the gripper
 command come from the highest-weighted member.  All members predict in one batched call (``PolicyBatch``).
+
+The robot state ends with the task's progress (gripper events done / the task's events), whose values
+mean different things to a member that learnt one primitive: pull-drawer's grab of the part, at 0.5,
+is a pick-place primitive's carry (its two events), a state in which that member never had its gripper
+open.  A ``primitive`` member sees the progress of the primitive the current phase is: 0 before its
+grasp, 0.5 holding, 1 after letting go.
 """
 
 from __future__ import annotations
@@ -34,6 +40,16 @@ def bagging_weights(observed: torch.Tensor, prototypes: torch.Tensor, temperatur
     return torch.softmax(cos / temperature, dim=0)
 
 
+def primitive_progress(state: torch.Tensor) -> torch.Tensor:
+    """``state`` (..., D) with its progress (the last entry) as a two-event primitive's: 0 before the
+    grasp (gripper open, events left), 0.5 holding (the gripper command, second last, closed), 1 once
+    every event is done."""
+    closed, progress = state[..., -2] > 0.5, state[..., -1]
+    out = state.clone()
+    out[..., -1] = torch.where(progress >= 1.0, 1.0, torch.where(closed, 0.5, 0.0))
+    return out
+
+
 def compose(actions: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """One action sequence (H, 7) from the members' (M, H, 7): linear velocity the weighted vector sum,
     angular velocity and gripper the highest-weighted member's."""
@@ -47,7 +63,8 @@ class Ensemble:
     executor drives it as it drives one policy; ``last_weights`` keeps the latest step's weights."""
 
     def __init__(self, policies: list[DiffusionPolicy], prototypes: torch.Tensor, encoder: MorphologyEncoder,
-                 names: list[str] | None = None, owners: list[int] | None = None):
+                 names: list[str] | None = None, owners: list[int] | None = None,
+                 primitive: list[bool] | None = None):
         owners = list(range(len(prototypes))) if owners is None else list(owners)
         if len(owners) != len(prototypes) or sorted(set(owners)) != list(range(len(policies))):
             raise ValueError(f"{len(policies)} policies but prototypes of members {sorted(set(owners))}")
@@ -57,6 +74,7 @@ class Ensemble:
         self.prototypes = F.normalize(torch.as_tensor(prototypes, dtype=torch.float32), dim=-1)
         self.encoder = encoder
         self.names = names or [f"policy_{i}" for i in range(len(policies))]
+        self.primitive = torch.tensor(primitive or [False] * len(policies))  # members that learnt primitives
         self.last_weights: torch.Tensor | None = None
 
     def weights(self, cloud: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -70,5 +88,7 @@ class Ensemble:
         if points.shape[0] != 1:
             raise ValueError("the ensemble predicts for one robot at a time (batch 1)")
         self.last_weights = self.weights(points[0, -1])
-        actions = self.batch.predict_action(points, state, generator=generator)[:, 0]  # (M, H, 7)
+        states = state.expand(len(self.primitive), *state.shape).clone()
+        states[self.primitive] = primitive_progress(states[self.primitive])
+        actions = self.batch.predict_action(points, states, generator=generator)[:, 0]  # (M, H, 7)
         return compose(actions, self.last_weights)[None]

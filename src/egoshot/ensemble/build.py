@@ -64,7 +64,8 @@ def build_ensemble(bundle, bundle_path: str | Path, cache: Path | None = None,
             "members": list(members), "prototypes": prototypes.tolist(), "owners": owners,
             "morphology_loss": [losses[0], losses[-1]], "objects": {n: len(c) for n, c in member_clouds.items()}},
             indent=2))
-    return Ensemble(list(members.values()), prototypes, encoder, names=list(members), owners=owners)
+    return Ensemble(list(members.values()), prototypes, encoder, names=list(members), owners=owners,
+                    primitive=[n != EGOCENTRIC for n in members])
 
 
 def load_ensemble(bundle, bundle_path: str | Path) -> Ensemble:
@@ -76,7 +77,8 @@ def load_ensemble(bundle, bundle_path: str | Path) -> Ensemble:
         policies = [bundle.policy if n == EGOCENTRIC else DiffusionPolicy.load(folder / "members" / n)
                     for n in doc["members"]]
         return Ensemble(policies, torch.tensor(doc["prototypes"]), MorphologyEncoder.load(folder / "morphology"),
-                        names=doc["members"], owners=doc.get("owners"))
+                        names=doc["members"], owners=doc.get("owners"),
+                        primitive=[n != EGOCENTRIC for n in doc["members"]])
     except (ValueError, KeyError, OSError) as e:
         raise UserError(f"{folder} is a corrupt ensemble ({e}): delete it, and `egoshot run` on that run "
                         "folder builds it again") from None
