@@ -9,7 +9,7 @@ from egoshot.policies.bundle import Bundle
 from egoshot.policies.diffusion.configuration import DiffusionConfig
 from egoshot.policies.diffusion.modeling import DiffusionPolicy
 from egoshot.refine.fine import OBS_DIM, FineConfig, FineController, FineEnv, train_fine
-from egoshot.refine.reward import SPHERE
+from egoshot.refine.reward import SPHERE, fine_reward, into_sphere
 from egoshot.sim import make
 
 
@@ -32,12 +32,29 @@ def test_fine_env_follows_the_gym_api_and_pays_the_formula(world):
     fine = FineEnv(env, ex)
     obs, _ = fine.reset(seed=5)
     assert obs.shape == (OBS_DIM,) and fine.observation_space.contains(obs)
-    p_target = ex.p_target()
-    obs, r, terminated, truncated, _ = fine.step(np.zeros(3, np.float32))
-    assert np.isfinite(r) and r <= -fine.reward.alpha * np.linalg.norm(env.ee_T()[:3, 3] - p_target) + 0.101
-    # The target keypose sits where the observation says, in the reference object's frame.
+    for action in (np.zeros(3, np.float32), np.array([0.5, -0.2, 0.3], np.float32)):
+        p0 = env.ee_T()[:3, 3].copy()
+        obs, r, terminated, truncated, _ = fine.step(action)
+        # Paid at the position the step sends the arm to: the coarse target moved by the fine action.
+        p_next = ex.commanded[:3, 3]
+        offset = ex.T_world[ex.reference][:3, :3] @ into_sphere(action)
+        assert np.allclose(p_next, ex.target[:3, 3] + offset)
+        assert r == fine_reward(p_next, ex.p_target(), p_next - p0, ex.coarse_direction, fine.reward)
+    # The target sits where the observation says, in the reference object's frame, in sphere radii.
     R = ex.T_world[ex.reference][:3, :3]
-    assert np.allclose(R @ obs[:3], ex.p_target() - env.ee_T()[:3, 3], atol=1e-5)
+    assert np.allclose(R @ obs[:3] * SPHERE, ex.p_target() - env.ee_T()[:3, 3], atol=1e-5)
+
+
+def test_the_fine_target_is_the_keypose_where_the_sphere_reaches_it_else_the_coarse_target(world):
+    env, ex = world
+    ex.reset(env)
+    key = ex.T_world[ex.reference] @ ex._keypose()
+    for off, reached in ((0.03, True), (0.08, False)):
+        ex.target = key.copy()
+        ex.target[:3, 3] += [0.0, off, 0.0]
+        assert np.allclose(ex.p_target(), key[:3, 3] if reached else ex.target[:3, 3])
+    ex.phase = ex.bundle.n_events  # after the last event: the coarse target
+    assert np.allclose(ex.p_target(), ex.target[:3, 3])
 
 
 def test_sac_trains_and_round_trips(world, tmp_path):

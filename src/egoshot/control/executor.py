@@ -33,6 +33,7 @@ from egoshot.perception.registration import register_upright
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
 from egoshot.policies.encoders import sample_points
 from egoshot.refine.fine import fine_observation
+from egoshot.refine.reward import SPHERE
 
 CAMERAS = ("front", "side")
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
@@ -119,7 +120,7 @@ class CoarseExecutor:
         self.gaps: list[float] = []  # this phase's distance to its keyframe's pose, per coarse step
         self.still = 0  # coarse steps left to stay still while the gripper acts
         self.nan_plans = 0  # predictions refused for NaN
-        self.target = env.ee_T()
+        self.target = self.commanded = env.ee_T()
         self.coarse_direction = np.zeros(3)  # this coarse step's move (world), for the fine reward
         self.guard = ArmGuard(env.control_dt, self.limits)
 
@@ -230,11 +231,16 @@ class CoarseExecutor:
 
     # -- the fine schedule -------------------------------------------------------------------------
     def p_target(self) -> np.ndarray:
-        """The fine controller's target (world): the next event's keypose, or, after the last event,
-        the coarse target."""
+        """The fine controller's target (world): the next event's keypose where the fine action can reach
+        it -- within its sphere around the coarse target -- and the coarse target elsewhere (after the
+        last event too).  A keypose farther off is the plan's to reach: its path goes round what the
+        straight line would cut through (pull-drawer's tab, pulled toward the part's grasp, dragged the
+        fingers across the drawer's front)."""
+        coarse = self.target[:3, 3].copy()
         if self.phase >= self.bundle.n_events:
-            return self.target[:3, 3].copy()
-        return (self.T_world[self.reference] @ self._keypose())[:3, 3]
+            return coarse
+        key = (self.T_world[self.reference] @ self._keypose())[:3, 3]
+        return key if np.linalg.norm(key - coarse) <= SPHERE else coarse
 
     def fine_observation(self) -> np.ndarray:
         return fine_observation(self.T_world[self.reference][:3, :3], self.env.ee_T()[:3, 3], self.target[:3, 3],
@@ -255,6 +261,7 @@ class CoarseExecutor:
             target = self.target.copy()
             target[:3, 3] += self.T_world[self.reference][:3, :3] @ offset
         self.tick += 1
+        self.commanded = target  # where this control step sends the arm: the fine reward's p_t
         return self.guard.command(self.env.ee_T(), target, float(self.closed))
 
 

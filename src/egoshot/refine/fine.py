@@ -33,8 +33,9 @@ MODEL_FILE, CONFIG_FILE = "sac.zip", "fine.json"
 
 def fine_observation(R_ref: np.ndarray, p_ee: np.ndarray, p_coarse: np.ndarray, p_target: np.ndarray,
                      closed: bool, progress: float, step_fraction: float) -> np.ndarray:
-    """What the fine policy sees (float32, OBS_DIM): world positions turned into the reference frame."""
-    to_ref = R_ref.T
+    """What the fine policy sees (float32, OBS_DIM): world offsets turned into the reference frame, in
+    units of the sphere's radius (an MLP's inputs of order one, not a few hundredths)."""
+    to_ref = R_ref.T / SPHERE
     return np.concatenate([to_ref @ (p_target - p_ee), to_ref @ (p_coarse - p_ee),
                            [float(closed), progress, step_fraction]]).astype(np.float32)
 
@@ -73,10 +74,9 @@ class FineEnv(gym.Env):
     def step(self, action):
         p0 = self.env.ee_T()[:3, 3].copy()
         arm = self.executor.act(self.task_obs, offset=into_sphere(action))
-        coarse = self.executor.coarse_direction.copy()
+        p_next, coarse = self.executor.commanded[:3, 3].copy(), self.executor.coarse_direction.copy()
         self.task_obs, _, terminated, truncated, info = self.env.step(arm)
-        p1 = self.env.ee_T()[:3, 3]
-        r = fine_reward(p1, self.executor.p_target(), p1 - p0, coarse, self.reward)
+        r = fine_reward(p_next, self.executor.p_target(), p_next - p0, coarse, self.reward)
         return self.executor.fine_observation(), r, terminated, truncated, info
 
 
@@ -118,7 +118,7 @@ class ProportionalFine:
         self.gain, self.radius = gain, radius
 
     def offset(self, observation: np.ndarray) -> np.ndarray:
-        return into_sphere(self.gain * np.asarray(observation[:3]) / self.radius, self.radius)
+        return into_sphere(self.gain * np.asarray(observation[:3]) * SPHERE / self.radius, self.radius)
 
 
 def train_fine(task_env, executor, config: FineConfig = FineConfig(), progress: bool = False) -> FineController:

@@ -3,12 +3,15 @@
     r_t = -alpha ||p_t - p_target|| + k 1(dtheta_t <= theta_max)
           + beta 1(d_m <= d_c and dtheta_t <= theta_max) - delta 1(dtheta_t > theta_max)
 
-p_t is the end effector's position after the fine step, p_target the target keypose's position;
-dtheta_t is the angle between the step's motion and the coarse action's direction, d_m the step's
-length.  The robot is paid for nearing the target, for moving along the coarse direction, more for
-doing so in short steps, and fined for moving against it.  A step (or a coarse direction) shorter
-than ``STILL`` has no direction: it counts as aligned (holding still never contradicts the coarse
-plan).
+p_t is the end effector's next position, the one the fine step commands (the coarse target moved by
+the fine action), p_target the target keypose's position; dtheta_t is the angle between the move to
+that next position and the coarse action's direction, d_m its length.  The robot is paid for nearing
+the target, for moving along the coarse direction, more for doing so in short steps, and fined for
+moving against it.  (Paid at the position the arm reached instead, which follows the command at the
+arm's pace, the fine action's effect drowned in the coarse motion's: SAC, 20 000 steps on
+pull-drawer, learnt one 4-5 cm offset for every state, and the full system lost its reaches.)
+A move (or a coarse direction) shorter than ``STILL`` has no direction: it counts as aligned
+(holding still never contradicts the coarse plan).
 """
 
 from __future__ import annotations
