@@ -27,7 +27,7 @@ import torch
 
 from egoshot import geometry as geo
 from egoshot.control.safety import ArmGuard, Limits
-from egoshot.data.proliferate import robot_grasp, state_vector
+from egoshot.data.proliferate import fixed_grasp, robot_grasp, state_vector
 from egoshot.errors import UserError
 from egoshot.perception.registration import register_upright
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
@@ -217,10 +217,14 @@ class CoarseExecutor:
         return pre
 
     def _keypose(self) -> np.ndarray:
-        """The event's pose in the reference frame; a close on a portable object where a parallel gripper
-        closes (``robot_grasp``, on the observed cloud), as proliferation trained it."""
+        """The event's pose in the reference frame; a close where a parallel gripper closes, on the
+        observed cloud: on a portable object ``robot_grasp``'s, as proliferation trained it, on a fixed
+        one ``fixed_grasp``'s (within KEY_NEAR the servo goes there, so the policy need not learn it)."""
         key = self.bundle.keyposes[self.phase]
-        return key.copy() if self.closed else robot_grasp(key, self.clouds[self.reference].numpy())
+        if self.closed:
+            return key.copy()
+        cloud = self.clouds[self.reference].numpy()
+        return fixed_grasp(robot_grasp(key, cloud), cloud)
 
     def _event(self, closed: bool) -> None:
         """The gripper acts: the next phase, with its own reference frame, so plan afresh."""

@@ -36,6 +36,8 @@ COARSE_DT = 0.5  # s: one coarse action; the fine controller (and the robot's co
 CARRIED = 0.03  # m: an object that moved this much while gripped was carried
 TIP_BELOW, TABLE_GAP = 0.007, 0.003  # m: where fingertips closing from above go (see robot_grasp)
 FINGER_HALF_WIDTH = 0.01  # m: the pads' half width (sim/robot.py): points this near the jaws' plane lie between them
+PAD_LENGTH, JAW_OPENING = 0.045, 0.08  # m: the pads' length back from the fingertips, the jaws' widest opening
+FIXED_REACH = 0.03  # m: how far along the pads' width a close on a fixed object may slide onto what it pinches
 FACING_FROM = 0.05  # m: a hand starting this far out (table plane) from an object shows the side it came from
 STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gripper closed (1), progress (1)
 
@@ -272,6 +274,38 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     dy = 0.5 * (between[:, 1].min() + between[:, 1].max()) if len(between) else 0.0
     key[:2, 3] += (dx * key[:3, 0] + dy * key[:3, 1])[:2]  # across the object, at the height set above
     return key
+
+
+def fixed_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """The pose a parallel gripper closes at, for a hand's grasp pose ``key`` on a fixed object (``cloud``
+    in the same frame): the hand pinched a part of it thinner than the jaws open (a case lid's fin, a
+    cabinet's tab), seen a centimetre or two off -- the person's pinch behind the fin's middle, then
+    the extraction's and the robot's registration errors -- and there the pads would close on the lid
+    behind the fin (open-box: the fingers on the lid, 0.8 cm short of the fin, in 10 of 10 trials).
+    Along the pads' width (the gripper's x) the pose slides, by up to ``FIXED_REACH``, onto the middle
+    of the nearest stretch where the pads have (nearly) the most of the object's points between them
+    and none beside the jaws at that depth (a surface wider than the opening cannot be pinched).
+    Where there is none, the hand's pose.  Portable objects are ``robot_grasp``'s."""
+    if np.ptp(cloud[:, :2], axis=0).max() < PORTABLE_SIZE:
+        return key
+    local = (cloud - key[:3, 3]) @ key[:3, :3]  # the object's points in the gripper's frame
+    along_pads = (local[:, 2] > -PAD_LENGTH) & (local[:, 2] < 0.005)  # the pads' length, and just past the tips
+    near = along_pads & (np.abs(local[:, 1]) < JAW_OPENING / 2 + FIXED_REACH)  # between the jaws, or beside them
+    between = np.abs(local[:, 1]) < JAW_OPENING / 2
+    shifts = np.arange(-FIXED_REACH, FIXED_REACH + 1e-9, 0.002)
+    counts = np.zeros(len(shifts))
+    for i, dx in enumerate(shifts):
+        column = near & (np.abs(local[:, 0] - dx) < FINGER_HALF_WIDTH)
+        if not np.any(column & ~between):
+            counts[i] = np.count_nonzero(column)
+    if counts.max() < 3:  # a pinch needs a few points: a stray one is no fin
+        return key
+    good = np.flatnonzero(counts >= 0.8 * counts.max())  # sampled clouds: counts vary by a point or two
+    runs = np.split(good, np.flatnonzero(np.diff(good) > 1) + 1)
+    nearest = min(runs, key=lambda run: np.abs(shifts[run]).min())
+    out = key.copy()
+    out[:3, 3] += shifts[nearest].mean() * key[:3, 0]
+    return out
 
 
 def state_vector(T_ref_ee: np.ndarray, closed: bool, progress: float) -> np.ndarray:
