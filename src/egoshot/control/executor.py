@@ -237,9 +237,9 @@ class CoarseExecutor:
     def p_target(self) -> np.ndarray:
         """The fine controller's target (world): the next event's keypose where the fine action can reach
         it -- within its sphere around the coarse target -- and the coarse target elsewhere (after the
-        last event too).  A keypose farther off is the plan's to reach: its path goes round what the
-        straight line would cut through (pull-drawer's tab, pulled toward the part's grasp, dragged the
-        fingers across the drawer's front)."""
+        last event too).  A keypose farther off is the plan's to reach, along its own path: pulled
+        straight toward the next keypose from anywhere, classical fine control got pull-drawer's
+        fingers away from the drawer in 1 of the 9 trials that pulled it (0.00 success, 10 trials)."""
         coarse = self.target[:3, 3].copy()
         if self.phase >= self.bundle.n_events:
             return coarse

@@ -281,7 +281,7 @@ def fixed_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     in the same frame): the hand pinched a part of it thinner than the jaws open (a case lid's fin, a
     cabinet's tab), seen a centimetre or two off -- the person's pinch behind the fin's middle, then
     the extraction's and the robot's registration errors -- and there the pads would close on the lid
-    behind the fin (open-box: the fingers on the lid, 0.8 cm short of the fin, in 10 of 10 trials).
+    behind the fin (open-box: traced, 0.8 cm short of it; in 10 of 10 trials the case stayed shut).
     Along the pads' width (the gripper's x) the pose slides, by up to ``FIXED_REACH``, onto the middle
     of the nearest stretch where the pads have (nearly) the most of the object's points between them
     and none beside the jaws at that depth (a surface wider than the opening cannot be pinched).
