@@ -108,13 +108,17 @@ def test_composition_is_a_weighted_vector_sum_with_the_top_members_rotation():
     assert torch.all(out[:, 3:6] == -1.0) and torch.all(out[:, 6] == 1.0)  # member 1 weighs most
 
 
-def test_ensemble_recomputes_the_weights_every_step():
+def _two_tiny_members():
     torch.manual_seed(0)
     config = DiffusionConfig(down_dims=(16, 32), n_points=64)
     policies = [DiffusionPolicy(config) for _ in range(2)]
     for p in policies:
         p.fit_normalizers(torch.rand(10, 3), torch.rand(10, config.state_dim), torch.rand(10, 7))
-    encoder = MorphologyEncoder(MorphologyConfig(n_points=64))
+    return config, policies, MorphologyEncoder(MorphologyConfig(n_points=64))
+
+
+def test_ensemble_recomputes_the_weights_every_step():
+    config, policies, encoder = _two_tiny_members()
     rng = np.random.default_rng(0)
     box, ball = shape_cloud("box", 0.05, rng, 64), shape_cloud("sphere", 0.03, rng, 64)
     ensemble = Ensemble(policies, encoder.embed([box, ball]), encoder)
@@ -142,12 +146,7 @@ def test_a_primitive_member_sees_the_progress_of_the_primitive_the_phase_is():
 
 
 def test_ensemble_gives_only_its_primitive_members_their_primitives_progress():
-    torch.manual_seed(0)
-    config = DiffusionConfig(down_dims=(16, 32), n_points=64)
-    policies = [DiffusionPolicy(config) for _ in range(2)]
-    for p in policies:
-        p.fit_normalizers(torch.rand(10, 3), torch.rand(10, config.state_dim), torch.rand(10, 7))
-    encoder = MorphologyEncoder(MorphologyConfig(n_points=64))
+    config, policies, encoder = _two_tiny_members()
     cloud = shape_cloud("box", 0.05, np.random.default_rng(0), 64)
     ensemble = Ensemble(policies, encoder.embed([cloud, cloud]), encoder, primitive=[True, False])
     seen = []
