@@ -66,3 +66,18 @@ def test_sac_trains_and_round_trips(world, tmp_path):
     for o in obs:
         a, b = controller.offset(o), again.offset(o)
         assert np.allclose(a, b) and np.linalg.norm(a) <= SPHERE + 1e-9
+
+
+def test_a_fine_controller_trained_on_other_observation_units_is_refused(world, tmp_path):
+    import json
+
+    from egoshot.errors import UserError
+
+    env, ex = world
+    train_fine(env, ex, FineConfig(steps=150, learning_starts=100, batch_size=32)).save(tmp_path / "fine")
+    doc = json.loads((tmp_path / "fine" / "fine.json").read_text())
+    del doc["observation_units"]  # as saved before observations were in sphere radii
+    (tmp_path / "fine" / "fine.json").write_text(json.dumps(doc))
+    with pytest.raises(UserError, match="trained on observations in metres"):
+        FineController.load(tmp_path / "fine")
+

@@ -52,6 +52,7 @@ class FineConfig:
     train_seed: int = 10_000  # the task seeds SAC trains on start here: far from evaluation's
     seed: int = 0
     reward: RewardConfig = RewardConfig()
+    observation_units: str = "sphere"  # offsets in sphere radii (in metres before: a policy for the other units)
 
 
 class FineEnv(gym.Env):
@@ -103,10 +104,14 @@ class FineController:
         path = Path(path)
         try:
             doc = json.loads((path / CONFIG_FILE).read_text())
+            units = doc.setdefault("observation_units", "metres")  # saved before the field
             config = FineConfig(**{**doc, "net_arch": tuple(doc["net_arch"]), "reward": RewardConfig(**doc["reward"])})
             model = SAC.load(path / MODEL_FILE, device="cpu")
         except Exception as e:  # missing, truncated or foreign files: many kinds of error
             raise UserError(f"{path} is not a readable fine controller ({type(e).__name__}: {e})") from None
+        if units != FineConfig.observation_units:
+            raise UserError(f"{path} was trained on observations in {units}, this egoshot gives them in "
+                            f"{FineConfig.observation_units}: delete it, and `egoshot run` trains it again")
         return cls(model, config)
 
 
