@@ -163,3 +163,31 @@ def test_the_hand_and_forearm_the_image_shows_are_not_static_scene():
     scene = [point(150, 250), point(490, 250), point(320, 20), point(320, 620)]
     out = outside_hand_image(np.array(hand + scene), kp, K)
     assert out.tolist() == [False] * len(hand) + [True] * len(scene)
+
+
+def test_a_grasp_whose_rotation_is_an_outlier_is_turned_as_its_last_frames_at_the_object():
+    """The fingertips' rotation in one frame can be far off; the object carried from that frame keeps
+    it.  A grasp frame 100 deg off the medoid of the gripper's last rotations at the object (4 frames
+    within a few deg of each other) takes the medoid's, with its own pinch position; one 10 deg off
+    keeps its own, as does one with no frames at the object before it."""
+    from egoshot import geometry as geo
+    from egoshot.data.extract import _Tracking
+    from egoshot.perception.tracking import ObjectTracker
+
+    rng = np.random.default_rng(0)
+    T_cam_obj = geo.make_T(geo.axis_angle_to_matrix([0.1, -0.2, 0.3]), [0.05, 0.0, 0.6])
+    tracking = _Tracking([ObjectTracker("cup", rng.uniform(-0.03, 0.03, (300, 3)) + [0.05, 0.0, 0.6],
+                                        T_cam_obj)], odometry=None, plane=None)
+    R_obj_grip = geo.axis_angle_to_matrix([np.pi, 0.0, 0.3])  # the true grasp: from above
+    for i in range(10, 14):
+        turn = geo.axis_angle_to_matrix(np.radians(1.5) * rng.normal(size=3))
+        tracking.at_object[0].append((i, geo.make_T(R_obj_grip @ turn, [0.0, 0.0, 0.05 - 0.005 * (i - 10)])))
+    take = geo.make_T(R_obj_grip @ geo.axis_angle_to_matrix([0.0, 0.0, np.radians(100)]), [0.002, 0.0, 0.03])
+    tracking.at_object[0].append((14, take))
+    T_obj_grip = np.linalg.inv(tracking._grasp(0, 14, T_cam_obj @ take))
+    assert np.degrees(geo.rotation_angle(T_obj_grip[:3, :3].T @ R_obj_grip)) < 5
+    assert np.allclose(T_obj_grip[:3, 3], take[:3, 3])
+    near = geo.make_T(R_obj_grip @ geo.axis_angle_to_matrix([0.0, 0.0, np.radians(10)]), [0.002, 0.0, 0.03])
+    assert np.allclose(np.linalg.inv(tracking._grasp(0, 14, T_cam_obj @ near)), near)
+    tracking.at_object[0].clear()
+    assert np.allclose(np.linalg.inv(tracking._grasp(0, 14, T_cam_obj @ take)), take)

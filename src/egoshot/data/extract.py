@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import Counter
+from collections import Counter, deque
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -61,6 +61,8 @@ SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no long
 REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fingers on it, maybe hidden)
 TAKEN_SHARE, TAKEN_WITHIN = 0.6, 60  # an object this much seen through within 2 s of a reach is taken
 STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
+STEADY_FRAMES, GRASP_OUTLIER = 5, np.radians(30)  # a grasp's rotation is judged against the gripper's last
+# 5 frames at the object (their rotations 8-16 deg apart in a synthetic pour)
 GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
 SCALE_BAND = (0.65, 1.25)  # a lifted hand projecting outside this share of its detected size (against the
 # take's median: the detector's metric shape is an average hand, not this one) was put on the wrong surface:
@@ -301,11 +303,29 @@ class _Tracking:
         # object: if it is then taken away unseen, the hand took it; its fingers closed on arrival
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
+        self.at_object = [deque(maxlen=STEADY_FRAMES) for _ in trackers]  # (frame, T_obj_gripper) of the
+        # last frames with the pinch at each portable object, for the grasp's rotation
 
     def _take(self, k: int, T_gripper_obj: np.ndarray) -> None:
         """Object k moves with the hand from now on, and where it stood is no longer static scene."""
         self.held[k] = T_gripper_obj
+        self.at_object[k].clear()
         self.odometry.forget(self.T_ref_obj[k][:3, 3], self.trackers[k].radius + CARRIED_MARGIN)
+
+    def _grasp(self, k: int, i: int, T_grip: np.ndarray) -> np.ndarray:
+        """T_gripper_obj of a grasp of object k in frame i: the gripper as the pinch is, unless its rotation
+        is an outlier among its last frames at the object (over GRASP_OUTLIER from their medoid): then
+        turned as the medoid.  One frame's rotation from the fingertips can be far off (101 deg in a
+        synthetic pour, its neighbours 8-16), and a carried object keeps it."""
+        T_obj_grip = np.linalg.inv(self.trackers[k].T) @ T_grip
+        recent = [T[:3, :3] for j, T in self.at_object[k] if i - j <= STAY_GAP]
+        if len(recent) >= 3:
+            R = np.stack(recent)
+            cos = (np.einsum("aij,bij->ab", R, R) - 1) / 2  # cos of the angle between each two rotations
+            medoid = R[np.argmin(np.arccos(np.clip(cos, -1, 1)).sum(axis=1))]
+            if geo.rotation_distance(medoid, T_obj_grip[:3, :3]) > GRASP_OUTLIER:
+                T_obj_grip = geo.make_T(medoid, T_obj_grip[:3, 3])
+        return np.linalg.inv(T_obj_grip)
 
     def step(self, depth, K, kp, kp_px, masks, config, i, dist) -> bool:
         """Frame i (kp: the lifted hand, kp_px: the detected one); False if the camera's pose cannot be
@@ -360,7 +380,8 @@ class _Tracking:
             if T_grip is not None and tr.portable and self.held[k] is None and len(model) and (
                     models[k].query(T_grip[:3, 3])[0] < REACH):
                 staying = self.reached[k] is not None and i - self.reached[k][1] <= STAY_GAP
-                self.reached[k] = (self.reached[k][0] if staying else i, i, np.linalg.inv(T_grip) @ tr.T)
+                self.at_object[k].append((i, np.linalg.inv(tr.T) @ T_grip))
+                self.reached[k] = (self.reached[k][0] if staying else i, i, self._grasp(k, i, T_grip))
         for k, tr in enumerate(self.trackers):
             fingers = hand
             for j, other in enumerate(models):  # what the fingers hold (or just put down) is not the hand
@@ -384,7 +405,7 @@ class _Tracking:
             grips = k == nearest and dist[k, i] < config.hold_distance and not any(
                 self.held[j] is not None or self.part[j] is not None for j in range(len(self.trackers)) if j != k)
             if grips and tr.portable and self.held[k] is None:
-                self._take(k, np.linalg.inv(T_grip) @ tr.T)
+                self._take(k, self._grasp(k, i, T_grip))
             elif grips and not tr.portable and self.part[k] is None:
                 model = tr.points_cam()
                 patch = model[np.linalg.norm(model - pinch, axis=1) < GRIPPED_PART]
