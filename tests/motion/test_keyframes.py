@@ -235,3 +235,15 @@ def test_a_brush_past_is_no_grasp():
     d = np.full((1, 40), 0.1)
     d[0, 10:13] = 0.002
     assert gripper_events(d, np.arange(40)) == []
+
+
+def test_a_brush_past_as_the_take_ends_is_no_grasp():
+    """After the release, the open hand passes within 5 mm of what it put down in the last 4 samples
+    (fewer than a grasp holds): no second close, whether or not the take's frame count is given."""
+    d, width = _held(60), np.full(60, 0.05)
+    width[30:] = 0.08
+    d[0, 30:] = 0.05  # let go and left
+    d[0, 56:] = 0.003
+    for end in (None, 70):
+        events = gripper_events(d, np.arange(60), width=width, end=end)
+        assert [(e["frame"], e["event"]) for e in events] == [(10, "close"), (30, "open")]

@@ -69,7 +69,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     each object's frame (K, M, 3), a close is dated back over the samples before it where the pinch was
     already within ``arrived`` of where it closed and the fingertips unseen or within the hysteresis
     band (``open_above``: a contact's gap reads that noisy): the hand had got there.  A hold shorter
-    than ``min_hold_frames`` samples was the hand brushing past: no events.  After letting go, the hand
+    than ``min_hold_frames`` samples was the hand brushing past: no events (also where the take ends
+    within it).  After letting go, the hand
     grasps again only once it has been seen over ``open_above`` from every object (the opening fingers
     stay near what they put down, and what it stands on).  A take that ends while the fingers are
     letting go (fewer than ``open_frames`` samples left) ends with the opening; one whose hand is last
@@ -131,6 +132,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
         # The hand is last seen holding on and the take ``end``s (its frame count) unseen: it let go
         # somewhere in the rest; as _onset does, the middle of it.
         events.append({"frame": int((frames[-1] + end) // 2), "event": "open", "object": holding})
+    elif holding is not None and len(frames) - held_from < config.min_hold_frames:
+        events.pop()  # the take ends before the hold lasted longer than a brush past: no grasp
     return events
 
 
