@@ -71,9 +71,10 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     band (``open_above``: a contact's gap reads that noisy): the hand had got there.  A hold shorter
     than ``min_hold_frames`` samples was the hand brushing past: no events (also where the take ends
     within it).  After letting go, the hand grasps again only once it has been seen over ``open_above``
-    from every object (the opening fingers stay near what they put down, and what it stands on).  A take that ends while the fingers are
-    letting go (fewer than ``open_frames`` samples left) ends with the opening; one whose hand is last
-    seen holding on, given its frame count ``end``, with an opening in the middle of the frames after.
+    from every object (the opening fingers stay near what they put down, and what it stands on).  A
+    take that ends while the fingers are letting go (fewer than ``open_frames`` samples left) ends with
+    the opening; one whose hand is last seen holding on, given its frame count ``end``, with an opening
+    in the middle of the frames after.
     """
     events, holding, run_start, run_len, held_from, let_go, gripped = [], None, 0, 0, 0, 0, 0
     k, w_grasp = 0, 0.0  # the object being closed on, or held; its grasp width
