@@ -320,9 +320,7 @@ class _Tracking:
         T_obj_grip = np.linalg.inv(self.trackers[k].T) @ T_grip
         recent = [T[:3, :3] for j, T in self.at_object[k] if i - j <= STAY_GAP]
         if len(recent) >= 3:
-            R = np.stack(recent)
-            cos = (np.einsum("aij,bij->ab", R, R) - 1) / 2  # cos of the angle between each two rotations
-            medoid = R[np.argmin(np.arccos(np.clip(cos, -1, 1)).sum(axis=1))]
+            medoid = min(recent, key=lambda a: sum(geo.rotation_distance(a, b) for b in recent))
             if geo.rotation_distance(medoid, T_obj_grip[:3, :3]) > GRASP_OUTLIER:
                 T_obj_grip = geo.make_T(medoid, T_obj_grip[:3, 3])
         return np.linalg.inv(T_obj_grip)
