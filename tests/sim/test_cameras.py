@@ -27,6 +27,9 @@ def test_depth_is_metric_on_a_known_plane():
     # And back-projected through K and T_world_cam, every such pixel lies on the plane z = 0.
     pts = geo.transform_points(frame.T_world_cam, backproject(frame.depth, frame.K)[table])
     assert np.abs(pts[:, 2]).max() < 1e-3
+    # The bare table is mottled, not one flat colour: the camera's odometry needs its pattern.
+    grey = frame.rgb[table].mean(axis=1)
+    assert grey.std() > 8, grey.std()
     env.close()
 
 

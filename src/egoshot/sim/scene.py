@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from egoshot.geometry import matrix_to_quat
 from egoshot.sim.robot import add_floating_gripper, add_panda
@@ -24,6 +25,9 @@ FIXED_CAMERAS = {
     "side": dict(pos=(0.25, -0.85, 0.6), look_at=(0.6, 0.0, 0.08), fovy=55.0),
 }
 PHYSICS_DT = 0.002
+TABLE_GREY = (0.62, 0.64, 0.68)  # grey: unlike skin or wood
+TABLE_TEXEL, TABLE_TEXTURE_TEXELS = 0.005, 256  # m per texel; the pattern repeats every 1.28 m
+TABLE_MOTTLE = 0.015  # m: the scale of the table top's mottling
 EGO_FOVY = 58.0  # vertical field of view of the egocentric RGB-D camera (RealSense D435-like colour)
 
 
@@ -35,6 +39,23 @@ def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> list[float]:
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return matrix_to_quat(np.stack([x, y, z], axis=1)).tolist()
+
+
+def add_table_texture(spec: mujoco.MjSpec) -> None:
+    """The table top's material: a grey laminate mottled at a few centimetres (fixed noise, the same in
+    every world).  A real table is never a flat colour, and a camera that sees only the table and a
+    round plate needs its pattern to tell how it turned (the geometry alone cannot)."""
+    size = TABLE_TEXTURE_TEXELS
+    noise = gaussian_filter(np.random.default_rng(0).standard_normal((size, size)), TABLE_MOTTLE / TABLE_TEXEL,
+                            mode="wrap")
+    shade = np.clip(1.0 + 0.12 * noise / noise.std(), 0.7, 1.3)
+    grey = np.array(TABLE_GREY)[None, None] * shade[..., None]
+    texture = spec.add_texture(name="table_top", type=mujoco.mjtTexture.mjTEXTURE_2D, width=size, height=size,
+                               nchannel=3)
+    texture.data = np.round(255 * grey).astype(np.uint8).tobytes()
+    material = spec.add_material(name="table_top", texuniform=True, texrepeat=[1 / (size * TABLE_TEXEL)] * 2,
+                                 specular=0.0, shininess=0.0)  # matte: no highlight wandering with the camera
+    material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "table_top"
 
 
 def base_spec(robot: str, hand_side: str = "right") -> mujoco.MjSpec:
@@ -65,8 +86,9 @@ def base_spec(robot: str, hand_side: str = "right") -> mujoco.MjSpec:
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
                    pos=[0, 0, TABLE_TOP - 0.75], rgba=[0.55, 0.55, 0.6, 1])
     table = world.add_body(name="table", pos=[TABLE_CENTER[0], TABLE_CENTER[1], TABLE_TOP - TABLE_HALF[2]])
+    add_table_texture(spec)
     table.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF),
-                   rgba=[0.62, 0.64, 0.68, 1], friction=[0.8, 0.01, 0.0001])  # grey: unlike skin or wood
+                   material="table_top", friction=[0.8, 0.01, 0.0001])
     for sx in (-1, 1):
         for sy in (-1, 1):
             table.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.03, 0.365],
