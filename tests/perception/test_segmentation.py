@@ -217,3 +217,60 @@ def test_forget_drops_points_in_the_first_frames_coordinates_from_the_keyframe_t
     assert len(odo._anchor.points) > 0.5 * len(odo._cloud(scene).points)
 
 
+
+
+def test_the_table_pattern_holds_a_turn_about_a_round_plate_that_its_shape_cannot():
+    """A table and a round plate look the same after the camera turns about the plate's axis: the
+    shape alone (point-to-plane ICP) cannot see the turn; the table's mottled colour can."""
+    from egoshot.perception.tracking import SceneOdometry
+
+    rng = np.random.default_rng(0)
+    table = _table(rng)
+    a, b = (table - C0) @ E1, (table - C0) @ E2
+    table_rgb = (0.6 + 0.08 * np.sin(2 * np.pi * a / 0.09 + 1.0) * np.cos(2 * np.pi * b / 0.07)
+                 + 0.04 * np.sin(2 * np.pi * (a + b) / 0.13))[:, None].repeat(3, axis=1)
+    r, t = np.sqrt(rng.uniform(0, 0.11 ** 2, 4000)), rng.uniform(0, 2 * np.pi, 4000)
+    plate = C0 + 0.015 * N + (r * np.cos(t))[:, None] * E1 + (r * np.sin(t))[:, None] * E2
+    scene, rgb = np.concatenate([table, plate]), np.concatenate([table_rgb, np.full((len(plate), 3), 0.9)])
+    # The camera turned 3 degrees about the plate's axis: the scene turns the other way about it.
+    T_move = geo.make_T(Rotation.from_rotvec(np.radians(3) * N).as_matrix(), np.zeros(3))
+    T_move[:3, 3] = C0 - T_move[:3, :3] @ C0
+    moved = geo.transform_points(T_move, scene)
+    for colors, within in ((rgb, (0.0, 0.3)), (None, (1.5, 3.5))):  # shape: most of it missed
+        T = SceneOdometry(scene, colors).update(moved, colors)
+        assert T is not None
+        assert within[0] <= np.degrees(geo.rotation_angle((T @ np.linalg.inv(T_move))[:3, :3])) <= within[1]
+    # A frame with nothing near the keyframe's points is lost (coloured ICP raises where it finds none).
+    assert SceneOdometry(scene, rgb).update(scene + 0.5 * N, rgb) is None
+
+
+def test_the_camera_is_followed_through_a_real_hand_held_clip():
+    """The real 7-Scenes kitchen clip (a hand-held Kinect, 21 cm and 32 degrees over 50 frames): every
+    second frame's pose from the scene odometry, with colours, stays within 5 cm and 2.5 degrees of the
+    clip's (KinectFusion's) poses, and none is lost."""
+    from PIL import Image
+
+    from egoshot.perception.segmentation import colors_at
+    from egoshot.perception.tracking import SceneOdometry
+
+    clip = REAL.parent / "moving_camera_7scenes" / "data" / "rgbd-frames"
+    if not clip.is_dir():
+        pytest.skip(f"real test data not found at {clip}")
+    K = np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])  # SOURCE.txt: 7-Scenes nominal
+
+    def frame(i):
+        depth = np.asarray(Image.open(clip / f"frame-{i:06d}.depth.png")).astype(float)
+        depth[depth >= 65535] = 0  # invalid
+        pts = backproject(depth / 1000.0, K, stride=4)
+        pts = pts[pts[:, 2] < 4.0]
+        rgb = np.asarray(Image.open(clip / f"frame-{i:06d}.color.png").convert("RGB"))
+        return pts, colors_at(pts, rgb, K), np.loadtxt(clip / f"frame-{i:06d}.pose.txt")  # world from camera
+
+    pts, rgb, P0 = frame(150)
+    odo = SceneOdometry(pts, rgb)
+    for i in range(152, 200, 2):
+        pts, rgb, P = frame(i)
+        T = odo.update(pts, rgb)
+        assert T is not None, f"lost at frame {i}"
+        err = T @ np.linalg.inv(np.linalg.inv(P) @ P0)
+        assert np.linalg.norm(err[:3, 3]) < 0.05 and np.degrees(geo.rotation_angle(err[:3, :3])) < 2.5, i

@@ -43,7 +43,7 @@ from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points,
                                       interaction_segments)
 from egoshot.motion.trajectory import directional_actions, smooth_poses, smooth_series
 from egoshot.perception.lifting import apparent_scale, lift_hand
-from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
+from egoshot.perception.segmentation import Plane, backproject, cluster_objects, colors_at, fit_table
 from egoshot.perception.tracking import MAX_STEP, RELEASE_STEP, ObjectTracker, SceneOdometry, object_frame, settle
 from egoshot.recording.reader import Recording
 
@@ -171,18 +171,18 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model: cKDTree
 
 @contextmanager
 def _detector(rec: Recording, config: ExtractConfig):
-    """(detect(i, rgb) -> hands, whether it needs the colour frames), closed after the frames."""
+    """detect(i, rgb) -> hands, closed after the frames."""
     if config.hands == "simulated":
         from egoshot.perception.hands import SimulatedHandDetector
 
         dets = SimulatedHandDetector.from_recording(rec.path, seed=config.seed).detect_all()
-        yield (lambda i, rgb: [] if dets[i] is None else [dets[i]]), False
+        yield lambda i, rgb: [] if dets[i] is None else [dets[i]]
     elif config.hands == "mediapipe":
         from egoshot.perception.mediapipe_hands import MediaPipeHandDetector
 
         mp = MediaPipeHandDetector(video=True)
         try:
-            yield (lambda i, rgb: mp.detect(rgb, timestamp_ms=round(1000 * i / rec.fps))), True
+            yield lambda i, rgb: mp.detect(rgb, timestamp_ms=round(1000 * i / rec.fps))
         finally:
             mp.close()  # its graph, left to the interpreter's exit, fails to shut down
     else:
@@ -219,9 +219,10 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
     plane = None
     use_masks = (rec.path / "masks").is_dir()
     scales: list[float] = []  # every lifted hand's apparent_scale so far
-    with _detector(rec, config) as (detect, needs_color):
+    with _detector(rec, config) as detect:
         for i in tqdm(range(n), desc="extract", unit="frame", disable=None if progress is None else not progress):
-            hands = detect(i, rec.color(i) if needs_color else None)
+            rgb = rec.color(i)  # the detector's input, and the scene's pattern for the camera's motion
+            hands = detect(i, rgb)
             depth = rec.depth(i)
             if hands:
                 detections[i] = hands[0]
@@ -239,11 +240,12 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                 plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
                 trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
                 rest = hand_points(_scene(depth, K, config), kp)[1]
-                odometry = SceneOdometry(rest[outside_hand_image(rest, hands[0].keypoints, K)])
+                rest = rest[outside_hand_image(rest, hands[0].keypoints, K)]
+                odometry = SceneOdometry(rest, colors_at(rest, rgb, K))
                 state = _Tracking(trackers, odometry, plane)
                 T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
                 dist = np.full((len(trackers), n), np.inf)
-            elif not state.step(depth, K, kp, hands[0].keypoints if hands else None, masks, config, i, dist):
+            elif not state.step(depth, rgb, K, kp, hands[0].keypoints if hands else None, masks, config, i, dist):
                 continue  # the camera's pose is lost in this frame: no object poses
             for k, tr in enumerate(trackers):
                 T_cam_objs[k, i] = tr.T
@@ -325,7 +327,7 @@ class _Tracking:
                 T_obj_grip = geo.make_T(medoid, T_obj_grip[:3, 3])
         return np.linalg.inv(T_obj_grip)
 
-    def step(self, depth, K, kp, kp_px, masks, config, i, dist) -> bool:
+    def step(self, depth, rgb, K, kp, kp_px, masks, config, i, dist) -> bool:
         """Frame i (kp: the lifted hand, kp_px: the detected one); False if the camera's pose cannot be
         found in it."""
         scene = _scene(depth, K, config)
@@ -341,7 +343,7 @@ class _Tracking:
             if self.held[k] is not None:
                 T, margin = (tr.T, CARRIED) if T_grip is None else (T_grip @ self.held[k], CARRIED_MARGIN)
                 static &= np.linalg.norm(rest - T[:3, 3], axis=1) > tr.radius + margin
-        T_cam_ref = self.odometry.update(rest[static])
+        T_cam_ref = self.odometry.update(rest[static], colors_at(rest[static], rgb, K))
         if T_cam_ref is None:
             return False
         if pulling:  # nor is it, from now on, where it was

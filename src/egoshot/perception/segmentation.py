@@ -22,10 +22,21 @@ def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndar
     return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
 
 
-def to_cloud(points: np.ndarray):
+def colors_at(points: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(P, 3) colours in [0, 1] of the camera-frame ``points`` where they project into ``rgb`` (H, W, 3)."""
+    h, w = rgb.shape[:2]
+    u = np.clip(np.rint(points[:, 0] / points[:, 2] * K[0, 0] + K[0, 2]).astype(int), 0, w - 1)
+    v = np.clip(np.rint(points[:, 1] / points[:, 2] * K[1, 1] + K[1, 2]).astype(int), 0, h - 1)
+    return rgb[v, u, :3] / 255.0
+
+
+def to_cloud(points: np.ndarray, colors: np.ndarray | None = None):
     import open3d as o3d
 
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    if colors is not None:
+        cloud.colors = o3d.utility.Vector3dVector(np.asarray(colors, float))
+    return cloud
 
 
 @dataclass

@@ -18,6 +18,8 @@ RELOCALISE_VOXEL = 0.02  # m: point spacing for relocalising a lost camera by fe
 RELOCALISE_EVERY = 3  # frames: a lost camera is relocalised on every 3rd (it costs ~10 frames' tracking)
 CAMERA_STEP = (0.03, np.radians(10))  # a camera held or worn by a person moves at most this much per frame
 CAMERA_REACH = 10  # ...and, however long it was lost, no farther than in this many frames (30 cm, 100 deg)
+COLOR_WEIGHT = 0.999  # coloured ICP: the geometric term's share; the rest, photometric, only holds what shape
+# cannot (Park et al. 2017's 0.968 let the pattern's noise pull a well-held camera off by 7 mm a frame)
 
 
 def settle(T_obj: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
@@ -128,34 +130,37 @@ def degenerate(cloud) -> bool:
 class SceneOdometry:
     """The camera's motion from the static scene (table, furniture, objects): T_cam_ref per frame.
 
-    Each frame's scene (hand removed) is aligned to a keyframe's by robust point-to-plane ICP; when
-    less of the keyframe is still seen, the current frame becomes the keyframe, so drift grows only
-    at keyframe changes.  A frame that fits badly, or whose scene leaves a motion unconstrained (see
-    ``degenerate``), is lost: no pose, and the next frames are matched from the last good pose until
-    one fits again.  'ref' is the camera at the first frame: the world frame.
+    Each frame's scene (hand removed) is aligned to a keyframe's by robust point-to-plane ICP, or by
+    coloured ICP where the points have colours (a table and a round plate leave a turn about the plate
+    unseen by shape alone; the table's pattern holds it); when less of the keyframe is still seen, the
+    current frame becomes the keyframe, so drift grows only at keyframe changes.  A frame that fits
+    badly, or whose scene leaves a motion unconstrained (see ``degenerate``), is lost: no pose, and
+    the next frames are matched from the last good pose until one fits again.  'ref' is the camera at
+    the first frame: the world frame.
     """
 
-    def __init__(self, scene: np.ndarray, voxel: float = 0.01, min_fitness: float = 0.5):
+    def __init__(self, scene: np.ndarray, colors: np.ndarray | None = None, voxel: float = 0.01,
+                 min_fitness: float = 0.5):
         self.voxel, self.min_fitness = voxel, min_fitness
         self.T_cam_key = np.eye(4)  # the current camera from the keyframe's
         self.T_key_ref = np.eye(4)
         self._velocity = np.eye(4)
         self.lost = 0  # frames in a row without a pose
-        self._set_keyframe(scene)
+        self._set_keyframe(scene, colors)
         self._anchor = self._key  # the first frame's scene: the world, without drift
         self._anchor_features = None  # its FPFH features, for relocalising (computed when first needed)
 
-    def _cloud(self, points: np.ndarray):
+    def _cloud(self, points: np.ndarray, colors: np.ndarray | None = None):
         import open3d as o3d
 
-        cloud = to_cloud(points).voxel_down_sample(self.voxel)
+        cloud = to_cloud(points, colors).voxel_down_sample(self.voxel)
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * self.voxel, max_nn=20))
         return cloud
 
-    def _set_keyframe(self, scene: np.ndarray) -> None:
+    def _set_keyframe(self, scene: np.ndarray, colors: np.ndarray | None) -> None:
         self.T_key_ref = self.T_cam_key @ self.T_key_ref
         self.T_cam_key = np.eye(4)
-        self._key = self._cloud(scene)
+        self._key = self._cloud(scene, colors)
 
     @property
     def T_cam_ref(self) -> np.ndarray:
@@ -181,14 +186,23 @@ class SceneOdometry:
 
         reg = o3d.pipelines.registration
         crit = reg.ICPConvergenceCriteria(max_iteration=30)
+        colored = key.has_colors() and target.has_colors()
         for dist in (0.04, 0.015):
-            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
-            result = reg.registration_icp(key, target, dist, T, est, crit)
+            if colored:  # the surfaces' pattern holds what their shape cannot (a turn about a round plate)
+                est = reg.TransformationEstimationForColoredICP(COLOR_WEIGHT, reg.TukeyLoss(k=dist / 2))
+                try:
+                    result = reg.registration_colored_icp(key, target, dist, T, est, crit)
+                except RuntimeError:  # no point within dist: it raises where point-to-plane ICP fits nothing
+                    return np.array(T), 0.0
+            else:
+                est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
+                result = reg.registration_icp(key, target, dist, T, est, crit)
             T = result.transformation
         return np.array(T), float(result.fitness)
 
-    def update(self, scene: np.ndarray) -> np.ndarray | None:
-        """T_cam_ref of the new frame from its scene points (camera frame, hand removed), or None if lost.
+    def update(self, scene: np.ndarray, colors: np.ndarray | None = None) -> np.ndarray | None:
+        """T_cam_ref of the new frame from its scene points (camera frame, hand removed) and their
+        colours (if the first frame's scene had them too), or None if lost.
 
         When the keyframe fits badly (it is leaving the view, or this frame was lost), the first
         frame's scene is tried before a new keyframe is started: the camera mostly looks back at the
@@ -199,13 +213,13 @@ class SceneOdometry:
         if len(scene) < 100:
             return self._lose()
         if self.lost >= RELOCALISE_EVERY:
-            T_anchor = self._relocalise(scene) if self.lost % RELOCALISE_EVERY == 0 else None
+            T_anchor = self._relocalise(scene, colors) if self.lost % RELOCALISE_EVERY == 0 else None
             if T_anchor is None:
                 return self._lose()
             self._velocity = np.eye(4)
             self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
             return self.T_cam_ref
-        target = self._cloud(scene)
+        target = self._cloud(scene, colors)
         if degenerate(target):
             return self._lose()
         T, fitness = self._register(self._key, target, T)
@@ -222,7 +236,7 @@ class SceneOdometry:
         self._velocity = np.eye(4) if self.lost else T @ np.linalg.inv(self.T_cam_key)
         self.T_cam_key, self.lost = T, 0
         if fitness < self.min_fitness:  # the keyframe is leaving the view: start a new one
-            self._set_keyframe(scene)
+            self._set_keyframe(scene, colors)
         return self.T_cam_ref
 
     def _features(self, points: np.ndarray):
@@ -234,7 +248,7 @@ class SceneOdometry:
             cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * RELOCALISE_VOXEL, max_nn=100))
         return cloud, fpfh
 
-    def _relocalise(self, scene: np.ndarray) -> np.ndarray | None:
+    def _relocalise(self, scene: np.ndarray, colors: np.ndarray | None) -> np.ndarray | None:
         """T_cam_ref found without a guess (a lost camera may have turned far): FPFH features matched
         by RANSAC against the first frame's scene, refined by ICP; None unless it fits well and the
         camera can have got there since its last pose."""
@@ -243,7 +257,7 @@ class SceneOdometry:
         reg = o3d.pipelines.registration
         if self._anchor_features is None:
             self._anchor_features = self._features(np.asarray(self._anchor.points))
-        target = self._cloud(scene)
+        target = self._cloud(scene, colors)
         if degenerate(target):
             return None
         (src, src_f), (dst, dst_f) = self._anchor_features, self._features(scene)
