@@ -1,4 +1,4 @@
-"""Table plane fit, object clustering and ICP object tracking on synthetic and real depth."""
+"""Table plane fit, object clustering, ICP object tracking and camera odometry on synthetic and real RGB-D."""
 
 from pathlib import Path
 
@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from egoshot import geometry as geo
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, fit_table
-from egoshot.perception.tracking import MAX_STEP, RELEASE_STEP, ObjectTracker, object_frame, settle
+from egoshot.perception.tracking import MAX_STEP, RELEASE_STEP, ObjectTracker, degenerate, object_frame, settle
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "tabletop_frames"
 
@@ -188,7 +188,7 @@ def test_a_lost_camera_is_relocalised_against_the_first_frame():
 def test_views_that_let_the_camera_slide_are_degenerate(view, expected):
     """The table alone lets ICP slide the camera along it, a table and one wall along the wall; boxes
     of several orientations hold it."""
-    from egoshot.perception.tracking import SceneOdometry, degenerate
+    from egoshot.perception.tracking import SceneOdometry
 
     rng = np.random.default_rng(0)
     a, h = np.meshgrid(np.arange(-0.4, 0.4, 0.005), np.arange(0.04, 0.3, 0.005))
@@ -198,6 +198,22 @@ def test_views_that_let_the_camera_slide_are_degenerate(view, expected):
              "workspace": _workspace(rng)}[view]
     odo = SceneOdometry(_workspace(rng))
     assert degenerate(odo._cloud(scene)) is expected
+
+
+def test_a_patterned_table_alone_holds_the_camera_a_plain_one_does_not():
+    """The table alone lets the camera slide by its shape; its colours' pattern (coloured ICP) holds
+    the slide, unless it is one colour (with a camera's 1 % noise)."""
+    from egoshot.perception.tracking import SceneOdometry
+
+    rng = np.random.default_rng(0)
+    table = _table(rng)
+    a, b = (table - C0) @ E1, (table - C0) @ E2
+    mottled = 0.6 + 0.08 * np.sin(2 * np.pi * a / 0.09 + 1.0) * np.cos(2 * np.pi * b / 0.07)
+    plain = 0.6 + rng.normal(0, 0.01, len(table))
+    odo = SceneOdometry(_workspace(rng))
+    assert not degenerate(odo._cloud(table, mottled[:, None].repeat(3, axis=1)))
+    assert degenerate(odo._cloud(table, plain[:, None].repeat(3, axis=1)))
+    assert degenerate(odo._cloud(table))
 
 
 def test_forget_drops_points_in_the_first_frames_coordinates_from_the_keyframe_too():

@@ -11,6 +11,8 @@ ICP_POINTS = 800
 ICP_DISTANCES = (0.02, 0.008)  # m: correspondence distances of the two ICP stages
 LOST_FITNESS = 0.25  # scene odometry: below this share of matched keyframe points the fit is not trusted
 MIN_CONSTRAINT = 10.0  # scene odometry: a view whose weakest shift fewer normals resist is degenerate
+PATTERN, PATTERN_NEIGHBOURS = 0.01, 10  # ...unless the colours about each point vary this much (std, of 1;
+# measured over 10 neighbours at 1 cm: the synthetic table 0.018, a plain one with 1 % colour noise 0.006)
 PORTABLE_SIZE = 0.18  # m: wider objects (cabinets, boxes, scales) are never carried by the hand
 MAX_STEP = (0.02, np.radians(5))  # ICP may correct a prediction by at most this much per frame
 RELEASE_STEP = (0.10, np.radians(30))  # ...and a just-released object's, carried on the hand's noisy pose
@@ -119,12 +121,22 @@ class ObjectTracker:
 
 
 def degenerate(cloud) -> bool:
-    """Whether point-to-plane ICP on ``cloud`` (with normals) can slide the camera unseen: the table
-    alone lets it slide anywhere along the table, a table and one cabinet face along their edge.  The
-    smallest eigenvalue of sum(n n^T) counts the normals that resist the weakest shift.  (Turns are
-    not tested: in the synthetic takes measured, the table and any object outline fixed them.)"""
+    """Whether ICP on ``cloud`` (with normals) can slide the camera unseen: a plain table alone lets it
+    slide anywhere along the table, a table and one cabinet face along their edge.  The smallest
+    eigenvalue of sum(n n^T) counts the normals that resist the weakest shift.  A patterned surface
+    holds the slide (coloured ICP): where the colours of each point's 10 nearest vary by PATTERN
+    (std, the median over points), the view is not degenerate whatever its shape.  (Turns are not
+    tested: in the synthetic takes measured, the table and any object outline fixed them.)"""
     n = np.asarray(cloud.normals)
-    return bool(np.linalg.eigvalsh(n.T @ n)[0] < MIN_CONSTRAINT)
+    if np.linalg.eigvalsh(n.T @ n)[0] >= MIN_CONSTRAINT:
+        return False
+    if not cloud.has_colors() or len(cloud.points) < PATTERN_NEIGHBOURS:
+        return True
+    from scipy.spatial import cKDTree
+
+    points, grey = np.asarray(cloud.points), np.asarray(cloud.colors).mean(axis=1)
+    near = cKDTree(points).query(points, k=PATTERN_NEIGHBOURS)[1]
+    return bool(np.median(grey[near].std(axis=1)) < PATTERN)
 
 
 class SceneOdometry:
