@@ -27,6 +27,21 @@ def test_phase_references_follow_the_events(demo):
     assert abs(phases.clouds["box"][:, :2].mean(axis=0)).max() < 1e-9
 
 
+def test_an_object_carried_and_put_back_where_it_stood_was_carried(demo):
+    """A container lifted over the box, poured out and put back in its own place moved while held:
+    its carry is relative to the box it went to, not to itself (in its own frame the held gripper
+    stays still, and a policy learns to stay)."""
+    n = demo.n_frames
+    there = geo.make_T(p=[0.25, 0.0, 0.22])  # on the box
+    cube_world = np.stack([np.eye(4)] * n)
+    for i in range(40, 80):  # out to the box and back, held
+        cube_world[i] = geo.make_T(p=there[:3, 3] * (1 - abs(i - 60) / 20))
+    G_world = cube_world @ demo.T_obj_gripper[39]
+    back = replace(demo, T_obj_gripper=np.linalg.inv(cube_world) @ G_world,
+                   T_obj_other={"box": np.linalg.inv(cube_world) @ geo.make_T(p=[0.25, 0.0, 0.0])})
+    assert phase_references(back, own_clouds(back), poses_in_main(back)) == ["cube", "box", "box"]
+
+
 def test_a_hand_starting_over_the_object_leaves_the_camera_to_tell_its_facing(demo):
     """A hand that starts right above the cube shows no side of it: the person's camera does (+y)."""
     G = demo.T_obj_gripper.copy()

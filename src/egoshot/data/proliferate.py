@@ -154,14 +154,16 @@ def poses_in_main(demo: Demo) -> dict[str, np.ndarray]:
 
 def _moved(demo: Demo, name: str, frames: tuple[int, int], clouds: dict[str, np.ndarray],
            T_main: dict[str, np.ndarray]) -> bool:
-    """Whether object ``name`` moved between two frames, relative to the largest other object (the
-    furniture stays put): a carried object did, a drawer's handle or a dial's knob did not, much."""
+    """Whether object ``name`` moved at any time between two frames (its grasp and its release), relative
+    to the largest other object (the furniture stays put): a carried object did -- also one put back
+    where it stood, as a container lifted, poured out and put back --, a drawer's handle did not, much."""
     others = [o for o in demo.objects if o != name]
     if not others:
         return False
     base = max(others, key=lambda o: np.ptp(clouds[o][:, :2], axis=0).max())
-    a, b = (np.linalg.inv(T_main[base][f]) @ T_main[name][f] for f in frames)
-    return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) > CARRIED)
+    span = slice(frames[0], frames[1] + 1)
+    rel = np.linalg.inv(T_main[base][span]) @ T_main[name][span]
+    return bool(np.linalg.norm(rel[:, :3, 3] - rel[0, :3, 3], axis=1).max() > CARRIED)
 
 
 def phase_references(demo: Demo, clouds: dict[str, np.ndarray], T_main: dict[str, np.ndarray]) -> list[str]:
