@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from egoshot import geometry as geo
 from egoshot.perception.segmentation import Plane, to_cloud
@@ -132,8 +133,6 @@ def degenerate(cloud) -> bool:
         return False
     if not cloud.has_colors() or len(cloud.points) < PATTERN_NEIGHBOURS:
         return True
-    from scipy.spatial import cKDTree
-
     points, grey = np.asarray(cloud.points), np.asarray(cloud.colors).mean(axis=1)
     near = cKDTree(points).query(points, k=PATTERN_NEIGHBOURS)[1]
     return bool(np.median(grey[near].std(axis=1)) < PATTERN)
