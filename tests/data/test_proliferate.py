@@ -32,10 +32,10 @@ def test_an_object_carried_and_put_back_where_it_stood_was_carried(demo):
     its carry is relative to the box it went to, not to itself (in its own frame the held gripper
     stays still, and a policy learns to stay)."""
     n = demo.n_frames
-    there = geo.make_T(p=[0.25, 0.0, 0.22])  # on the box
+    on_box = np.array([0.25, 0.0, 0.22])
     cube_world = np.stack([np.eye(4)] * n)
     for i in range(40, 80):  # out to the box and back, held
-        cube_world[i] = geo.make_T(p=there[:3, 3] * (1 - abs(i - 60) / 20))
+        cube_world[i] = geo.make_T(p=on_box * (1 - abs(i - 60) / 20))
     G_world = cube_world @ demo.T_obj_gripper[39]
     back = replace(demo, T_obj_gripper=np.linalg.inv(cube_world) @ G_world,
                    T_obj_other={"box": np.linalg.inv(cube_world) @ geo.make_T(p=[0.25, 0.0, 0.0])})

@@ -343,7 +343,8 @@ class _Tracking:
             if self.held[k] is not None:
                 T, margin = (tr.T, CARRIED) if T_grip is None else (T_grip @ self.held[k], CARRIED_MARGIN)
                 static &= np.linalg.norm(rest - T[:3, 3], axis=1) > tr.radius + margin
-        T_cam_ref = self.odometry.update(rest[static], colors_at(rest[static], rgb, K))
+        still = rest[static]
+        T_cam_ref = self.odometry.update(still, colors_at(still, rgb, K))
         if T_cam_ref is None:
             return False
         if pulling:  # nor is it, from now on, where it was

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from egoshot import geometry as geo
+
 
 def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndarray | None = None) -> np.ndarray:
     """Camera-frame points (P, 3) of the valid depth pixels, every ``stride``-th row and column."""
@@ -24,9 +26,8 @@ def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndar
 
 def colors_at(points: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(P, 3) colours in [0, 1] of the camera-frame ``points`` where they project into ``rgb`` (H, W, 3)."""
-    h, w = rgb.shape[:2]
-    u = np.clip(np.rint(points[:, 0] / points[:, 2] * K[0, 0] + K[0, 2]).astype(int), 0, w - 1)
-    v = np.clip(np.rint(points[:, 1] / points[:, 2] * K[1, 1] + K[1, 2]).astype(int), 0, h - 1)
+    uv = np.rint(geo.project(points, np.eye(4), K)[0]).astype(int)
+    u, v = np.clip(uv[:, 0], 0, rgb.shape[1] - 1), np.clip(uv[:, 1], 0, rgb.shape[0] - 1)
     return rgb[v, u, :3] / 255.0
 
 
