@@ -53,7 +53,7 @@ def main() -> None:
             mp_time[0] += time.perf_counter() - t
             return [] if simulated[i] is None else [simulated[i]]
 
-        ex._detector = lambda rec_, config_: contextlib.nullcontext((detect_with_mediapipe, True))
+        ex._detector = lambda rec_, config_: contextlib.nullcontext(detect_with_mediapipe)
         t0 = time.perf_counter()
         ex.extract(rec, config, progress=False)
         fps_mediapipe = n / (time.perf_counter() - t0)
