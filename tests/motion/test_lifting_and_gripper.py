@@ -104,3 +104,18 @@ def test_a_hand_placed_on_a_nearer_surface_looks_too_big_for_its_depth():
     assert apparent_scale(lift_hand(uv, shape, depth, K), uv, K) > SCALE_BAND[1]
     tracked = lift_hand(uv, shape, depth, K, previous=truth)
     assert abs(np.log(apparent_scale(tracked, uv, K))) < np.log(SCALE_BAND[1]) / 4
+
+
+def test_the_hand_fit_rotation_has_the_right_jacobian_it_claims():
+    """The hand fit's analytic Jacobian rests on R(w + d) = R(w) exp([J_r d]x); check it against SciPy."""
+    from scipy.spatial.transform import Rotation
+
+    from egoshot.perception.lifting import _exp_so3
+
+    rng = np.random.default_rng(0)
+    for w in [np.zeros(3), np.array([1e-9, 0, 0]), rng.normal(size=3), 2.5 * np.array([0.6, -0.0, 0.8])]:
+        R, J_r = _exp_so3(w)
+        assert np.allclose(R, Rotation.from_rotvec(w).as_matrix(), atol=1e-9)
+        d = 1e-6 * rng.normal(size=3)
+        step = Rotation.from_matrix(R.T @ Rotation.from_rotvec(w + d).as_matrix()).as_rotvec()
+        assert np.allclose(step, J_r @ d, atol=1e-11)

@@ -62,7 +62,6 @@ def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np
     Without a shape, each keypoint is lifted on its own.
     """
     from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
 
     pts, ok = lift_keypoints(uv, depth, K)
     if shape is None:
@@ -73,19 +72,47 @@ def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np
     conf = np.ones(len(uv)) if confidence is None else np.clip(confidence, 0.05, 1.0)
     sigma_px = max(2.0, 0.134 * float(np.linalg.norm(uv[9] - uv[0])))  # a detector's typical pixel error
     was = None if previous is None else previous.mean(axis=0) - shape.mean(axis=0)
+    weight = (np.sqrt(conf) / sigma_px)[:, None]
+    f = np.array([K[0, 0], K[1, 1]])
+    shape_skew = np.cross(shape[:, :, None], np.eye(3)[None], axis=1)  # [s]x per keypoint: (21, 3, 3)
+
+    def placed(x):
+        R, J_r = _exp_so3(x[:3])
+        return shape @ R.T + x[3:], R, J_r
 
     def residuals(x):
-        X = Rotation.from_rotvec(x[:3]).apply(shape) + x[3:]
+        X = placed(x)[0]
         z = np.maximum(X[:, 2], 1e-3)
-        proj = np.stack([X[:, 0] / z * K[0, 0] + K[0, 2], X[:, 1] / z * K[1, 1] + K[1, 2]], axis=1)
-        reproj = ((proj - uv) / sigma_px * np.sqrt(conf)[:, None]).ravel()
+        proj = X[:, :2] / z[:, None] * f + K[:2, 2]
         moved = [] if was is None else (x[3:] - was) / MOTION_SIGMA
-        return np.concatenate([reproj, (X[seen, 2] - pts[seen, 2]) / DEPTH_SIGMA, x[:3] / ROTATION_PRIOR, moved])
+        return np.concatenate([((proj - uv) * weight).ravel(), (X[seen, 2] - pts[seen, 2]) / DEPTH_SIGMA,
+                               x[:3] / ROTATION_PRIOR, moved])
+
+    def jacobian(x):
+        X, R, J_r = placed(x)
+        dX = np.concatenate([-np.einsum("ij,njk,kl->nil", R, shape_skew, J_r),  # d(R s)/dw = -R [s]x J_r
+                             np.broadcast_to(np.eye(3), (len(X), 3, 3))], axis=2)  # (21, 3, 6)
+        z = np.maximum(X[:, 2], 1e-3)
+        dz = dX[:, 2] * (X[:, 2] > 1e-3)[:, None]
+        dproj = (dX[:, :2] / z[:, None, None] - (X[:, :2] / z[:, None] ** 2)[:, :, None] * dz[:, None]) * f[:, None]
+        rows = [(dproj * weight[:, :, None]).reshape(-1, 6), dX[seen, 2] / DEPTH_SIGMA,
+                np.eye(3, 6) / ROTATION_PRIOR] + ([] if was is None else [np.eye(3, 6, 3) / MOTION_SIGMA])
+        return np.concatenate(rows)
 
     starts = [np.median(pts[seen] - shape[seen], axis=0)] + ([] if was is None else [was])
-    fits = [least_squares(residuals, np.concatenate([np.zeros(3), t0]), loss="cauchy", f_scale=1.0) for t0 in starts]
-    best = min(fits, key=lambda sol: sol.cost)
-    return Rotation.from_rotvec(best.x[:3]).apply(shape) + best.x[3:]
+    fits = [least_squares(residuals, np.concatenate([np.zeros(3), t0]), jac=jacobian, loss="cauchy", f_scale=1.0)
+            for t0 in starts]
+    return placed(min(fits, key=lambda sol: sol.cost).x)[0]
+
+
+def _exp_so3(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation exp([w]x) and its right Jacobian J_r: R(w + d) = R(w) exp([J_r d]x) to first order."""
+    theta = float(np.linalg.norm(w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-8:
+        return np.eye(3) + W, np.eye(3) - W / 2
+    a, b = np.sin(theta) / theta, (1 - np.cos(theta)) / theta ** 2
+    return np.eye(3) + a * W + b * W @ W, np.eye(3) - b * W + (1 - a) / theta ** 2 * W @ W
 
 
 def apparent_scale(kp: np.ndarray, uv: np.ndarray, K: np.ndarray) -> float:
