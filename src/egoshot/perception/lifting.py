@@ -25,20 +25,27 @@ def lift_keypoints(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, radius: int
         surface_offset = JOINT_BEHIND_SURFACE if len(uv) == 21 else float(JOINT_BEHIND_SURFACE[8])
     offsets = np.broadcast_to(surface_offset, len(uv))
     h, w = depth.shape
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    iu, iv = np.round(uv).astype(int).T
+    inside = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+    # Every keypoint's patch at once (N, (2 radius + 1)^2); holes and what lies beyond the image are NaN.
+    step = np.arange(-radius, radius + 1)
+    rows, cols = (iv[:, None] + step)[:, :, None], (iu[:, None] + step)[:, None, :]
+    within = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    patch = depth[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)]
+    vals = np.sort(np.where(within & (patch > 0), patch, np.inf).reshape(len(uv), -1), axis=1)
+    count = np.isfinite(vals).sum(axis=1)
+    ok = inside & (count >= 3)
+    vals, count = vals[ok], count[ok]
+    # Sorted, the valid depths lead each row: the 25th percentile (linear, as np.percentile) and the
+    # median of those within near_band of it (a leading run too) are read off by index.
+    pos = 0.25 * (count - 1)
+    lo, frac, row = np.floor(pos).astype(int), pos % 1, np.arange(len(vals))
+    near = vals[row, lo] + frac * (vals[row, np.minimum(lo + 1, count - 1)] - vals[row, lo])
+    kept = (vals <= near[:, None] + near_band).sum(axis=1)
+    z = 0.5 * (vals[row, (kept - 1) // 2] + vals[row, kept // 2]) + offsets[ok]
     pts = np.zeros((len(uv), 3))
-    ok = np.zeros(len(uv), bool)
-    for j, (u, v) in enumerate(np.asarray(uv, float)):
-        iu, iv = int(round(u)), int(round(v))
-        if not (0 <= iu < w and 0 <= iv < h):
-            continue
-        patch = depth[max(0, iv - radius):iv + radius + 1, max(0, iu - radius):iu + radius + 1]
-        vals = patch[patch > 0]
-        if vals.size < 3:
-            continue
-        near = np.percentile(vals, 25)
-        z = float(np.median(vals[vals <= near + near_band])) + offsets[j]
-        pts[j] = [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]
-        ok[j] = True
+    pts[ok] = np.stack([(uv[ok, 0] - K[0, 2]) / K[0, 0] * z, (uv[ok, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
     return pts, ok
 
 
