@@ -192,14 +192,19 @@ class SceneOdometry:
             self._anchor, self._anchor_features = anchor, None
         self._key = self._anchor if relocalised else without(self._key, self.T_key_ref)
 
-    def _register(self, key, target, T):
+    def _register(self, key, target, T, coarse: bool = False):
+        """(T_cam_key, fitness) of ``target`` against ``key`` from the guess T by robust ICP, coloured
+        where both clouds have colours: the surfaces' pattern holds what their shape cannot (a turn
+        about a round plate), and from the motion model's guess it needs no coarse stage first (about
+        half the time; see the README for what that changed).  Shape alone, or a rough guess
+        (``coarse``), goes from coarse to fine."""
         import open3d as o3d
 
         reg = o3d.pipelines.registration
         crit = reg.ICPConvergenceCriteria(max_iteration=30)
         colored = key.has_colors() and target.has_colors()
-        for dist in (0.04, 0.015):
-            if colored:  # the surfaces' pattern holds what their shape cannot (a turn about a round plate)
+        for dist in (0.04, 0.015) if coarse or not colored else (0.015,):
+            if colored:
                 est = reg.TransformationEstimationForColoredICP(COLOR_WEIGHT, reg.TukeyLoss(k=dist / 2))
                 try:
                     result = reg.registration_colored_icp(key, target, dist, T, est, crit)
@@ -233,11 +238,11 @@ class SceneOdometry:
         target = self._cloud(scene, colors)
         if degenerate(target):
             return self._lose()
-        T, fitness = self._register(self._key, target, T)
+        T, fitness = self._register(self._key, target, T, coarse=self.lost > 0)  # a lost pose is a rough guess
         good = fitness >= LOST_FITNESS and self._plausible(T)
         if not good or fitness < self.min_fitness:
             guess = (T if good else self.T_cam_key) @ self.T_key_ref  # the camera from the first frame's
-            T_anchor, fit_anchor = self._register(self._anchor, target, guess)
+            T_anchor, fit_anchor = self._register(self._anchor, target, guess, coarse=self.lost > 0 or not good)
             if fit_anchor >= self.min_fitness and self._plausible(T_anchor @ np.linalg.inv(self.T_key_ref)):
                 self._velocity = np.eye(4) if self.lost else T_anchor @ np.linalg.inv(self.T_cam_ref)
                 self._key, self.T_key_ref, self.T_cam_key, self.lost = self._anchor, np.eye(4), T_anchor, 0
@@ -279,7 +284,7 @@ class SceneOdometry:
                 src, dst, src_f, dst_f, True, d, reg.TransformationEstimationPointToPoint(False), 3,
                 [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
                 reg.RANSACConvergenceCriteria(20000, 0.999))
-        T, fitness = self._register(self._anchor, target, result.transformation)
+        T, fitness = self._register(self._anchor, target, result.transformation, coarse=True)
         return T if fitness >= self.min_fitness and self._plausible(T @ np.linalg.inv(self.T_key_ref)) else None
 
     def _plausible(self, T: np.ndarray) -> bool:
