@@ -96,6 +96,14 @@ def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     return np.linalg.norm(ap - t[..., None] * ab[None], axis=2)
 
 
+def _near_segment(points: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
+    """Which points (P, D) lie within ``radius`` of the segment a-b; only those in its box are measured."""
+    inside = np.all((points > np.minimum(a, b) - radius) & (points < np.maximum(a, b) + radius), axis=1)
+    near = np.zeros(len(points), bool)
+    near[inside] = _segment_distance(points[inside], a, b)[:, 0] < radius
+    return near
+
+
 def hand_points(points: np.ndarray, kp: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """(the hand's points, the rest, without the forearm): near the hand's bones, with clearance."""
     if kp is None or not len(points):
@@ -108,7 +116,7 @@ def hand_points(points: np.ndarray, kp: np.ndarray | None) -> tuple[np.ndarray, 
     hand[near] = _segment_distance(points[near], kp[bones[:, 0]], kp[bones[:, 1]]).min(axis=1) < HAND_CLEARANCE
     back = kp[0] - kp[9]
     back /= max(np.linalg.norm(back), 1e-9)
-    arm = _segment_distance(points, kp[0], kp[0] + FOREARM[0] * back)[:, 0] < FOREARM[1]
+    arm = _near_segment(points, kp[0], kp[0] + FOREARM[0] * back, FOREARM[1])
     return points[hand], points[~hand & ~arm]
 
 
@@ -127,7 +135,7 @@ def outside_hand_image(points: np.ndarray, keypoints_px: np.ndarray, K: np.ndarr
     bones = np.array(BONES + ((0, 9), (0, 13), (1, 5)))  # and across the palm
     out[box] = _segment_distance(uv[box], px[bones[:, 0]], px[bones[:, 1]]).min(axis=1) > r
     away = back / max(np.linalg.norm(back), 1e-9)
-    arm = _segment_distance(uv, px[0], px[0] + HAND_IMAGE[2] * palm * away)[:, 0] < HAND_IMAGE[1] * palm
+    arm = _near_segment(uv, px[0], px[0] + HAND_IMAGE[2] * palm * away, HAND_IMAGE[1] * palm)
     return out & ~arm
 
 
@@ -189,6 +197,36 @@ def _detector(rec: Recording, config: ExtractConfig):
         raise UserError(f"unknown hand detector {config.hands!r}: use mediapipe or simulated")
 
 
+READ_AHEAD = 4  # frames read and searched for hands ahead of the one being tracked
+
+
+@contextmanager
+def _read_ahead(rec: Recording, detect, config: ExtractConfig):
+    """An iterator of (i, rgb, depth, scene, hands) over every frame, in order (scene: its points within
+    reach, camera frame).  Reading the frames, their points and their hands run in one worker thread a
+    few frames ahead of the rest, so on two cores the detector's time overlaps the tracking's (one
+    worker: a video-mode detector takes its frames in order)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def read(i):
+        rgb, depth = rec.color(i), rec.depth(i)  # rgb: the detector's input, and the scene's pattern
+        return i, rgb, depth, _scene(depth, rec.camera.color.K, config), detect(i, rgb)
+
+    def frames():
+        pending = deque(pool.submit(read, i) for i in range(min(READ_AHEAD, len(rec))))
+        for i in range(READ_AHEAD, len(rec) + READ_AHEAD):
+            frame = pending.popleft().result()  # re-raises the worker's error (a corrupt frame)
+            if i < len(rec):
+                pending.append(pool.submit(read, i))
+            yield frame
+
+    pool = ThreadPoolExecutor(max_workers=1)
+    try:
+        yield frames()
+    finally:  # before the detector closes: it may be running on a frame no one will take
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _read_masks(rec: Recording, i: int) -> np.ndarray | None:
     path = rec.path / "masks" / f"{i:06d}.png"
     if not path.is_file():
@@ -219,11 +257,9 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
     plane = None
     use_masks = (rec.path / "masks").is_dir()
     scales: list[float] = []  # every lifted hand's apparent_scale so far
-    with _detector(rec, config) as detect:
-        for i in tqdm(range(n), desc="extract", unit="frame", disable=None if progress is None else not progress):
-            rgb = rec.color(i)  # the detector's input, and the scene's pattern for the camera's motion
-            hands = detect(i, rgb)
-            depth = rec.depth(i)
+    with _detector(rec, config) as detect, _read_ahead(rec, detect, config) as frames:
+        for i, rgb, depth, scene, hands in tqdm(frames, total=n, desc="extract", unit="frame",
+                                         disable=None if progress is None else not progress):
             if hands:
                 detections[i] = hands[0]
                 previous = kp_cam[i - 1] if i and np.isfinite(kp_cam[i - 1, 0, 0]) else None
@@ -239,13 +275,14 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                     continue
                 plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
                 trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
-                rest = hand_points(_scene(depth, K, config), kp)[1]
+                rest = hand_points(scene, kp)[1]
                 rest = rest[outside_hand_image(rest, hands[0].keypoints, K)]
                 odometry = SceneOdometry(rest, colors_at(rest, rgb, K))
                 state = _Tracking(trackers, odometry, plane)
                 T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
                 dist = np.full((len(trackers), n), np.inf)
-            elif not state.step(depth, rgb, K, kp, hands[0].keypoints if hands else None, masks, config, i, dist):
+            elif not state.step(depth, scene, rgb, K, kp, hands[0].keypoints if hands else None, masks, config,
+                                i, dist):
                 continue  # the camera's pose is lost in this frame: no object poses
             for k, tr in enumerate(trackers):
                 T_cam_objs[k, i] = tr.T
@@ -327,10 +364,9 @@ class _Tracking:
                 T_obj_grip = geo.make_T(medoid, T_obj_grip[:3, 3])
         return np.linalg.inv(T_obj_grip)
 
-    def step(self, depth, rgb, K, kp, kp_px, masks, config, i, dist) -> bool:
-        """Frame i (kp: the lifted hand, kp_px: the detected one); False if the camera's pose cannot be
-        found in it."""
-        scene = _scene(depth, K, config)
+    def step(self, depth, scene, rgb, K, kp, kp_px, masks, config, i, dist) -> bool:
+        """Frame i (scene: its points within reach; kp: the lifted hand, kp_px: the detected one); False
+        if the camera's pose cannot be found in it."""
         hand, rest = hand_points(scene, kp)
         T_grip = gripper_from_hand(kp)[0] if kp is not None else None
         pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0) if kp is not None else None
