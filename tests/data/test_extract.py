@@ -90,6 +90,16 @@ def test_no_hand_ever_found_is_a_clear_error(rec, tmp_path, capsys):
     assert not (tmp_path / "demo").exists()
 
 
+def test_a_corrupt_frame_midway_stops_extraction_with_its_name(rec, tmp_path, capsys):
+    """Frames are read ahead in a worker thread: its error reaches the user as any other does."""
+    short = _short_copy(rec, tmp_path / "corrupt")
+    (short / "color/000013.png").write_bytes(b"not a png")
+    assert main(["extract", str(short), "--out", str(tmp_path / "demo"), "--hands", "simulated"]) == 2
+    err = capsys.readouterr().err
+    assert "color/000013.png: corrupt or unreadable frame" in err and "Traceback" not in err
+    assert not (tmp_path / "demo").exists()
+
+
 def test_no_object_on_the_table_is_a_clear_error(rec, tmp_path, capsys):
     flat = np.full((480, 640), 700, np.uint16)  # an empty table seen square-on, 0.7 m away
     short = _short_copy(rec, tmp_path / "flat", depth=flat)
