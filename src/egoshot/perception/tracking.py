@@ -150,7 +150,7 @@ class SceneOdometry:
     the first frame: the world frame.
     """
 
-    def __init__(self, scene: np.ndarray, colors: np.ndarray | None = None, voxel: float = 0.01,
+    def __init__(self, scene: np.ndarray, colors: np.ndarray | None = None, voxel: float = 0.0125,
                  min_fitness: float = 0.5):
         self.voxel, self.min_fitness = voxel, min_fitness
         self.T_cam_key = np.eye(4)  # the current camera from the keyframe's
