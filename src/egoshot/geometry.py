@@ -166,10 +166,11 @@ def rotation_distance(R1: np.ndarray, R2: np.ndarray) -> float:
     return rotation_angle(R1.T @ R2)
 
 
-def project(points_world: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pinhole projection (OpenCV camera frame): pixel coordinates (..., 2) and depths (...) of world points."""
+def project(points_world: np.ndarray, T_world_cam: np.ndarray | None, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection (OpenCV camera frame): pixel coordinates (..., 2) and depths (...) of world points
+    (of camera-frame points if T_world_cam is None)."""
     pts = np.asarray(points_world, dtype=float)
-    p = transform_points(invert(T_world_cam), pts.reshape(-1, 3))
+    p = pts.reshape(-1, 3) if T_world_cam is None else transform_points(invert(T_world_cam), pts.reshape(-1, 3))
     z = p[:, 2]
     uv = p[:, :2] / np.maximum(z[:, None], 1e-9) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
     return uv.reshape(*pts.shape[:-1], 2), z.reshape(pts.shape[:-1])

@@ -125,18 +125,28 @@ def outside_hand_image(points: np.ndarray, keypoints_px: np.ndarray, K: np.ndarr
     detected keypoints' bones and palm, dilated, and a band from the wrist away from the fingers
     (sizes: HAND_IMAGE).  It needs no depth: the hand of a frame whose lift failed or was dropped, and
     the fringe a noisy lift leaves, are kept out of the static scene all the same."""
+    import cv2
+
     px = np.asarray(keypoints_px, float)
-    uv = geo.project(points, np.eye(4), K)[0]
     back = px[0] - px[9]  # from the middle knuckle to the wrist, and on along the forearm
     palm = max(np.linalg.norm(back), 1.6 * np.linalg.norm(px[5] - px[17]), 1.0)
+    bones = [(px[a], px[b], HAND_IMAGE[0] * palm) for a, b in BONES + ((0, 9), (0, 13), (1, 5))]  # and the palm
+    forearm = px[0] + HAND_IMAGE[2] * palm * back / max(np.linalg.norm(back), 1e-9)
+    bones.append((px[0], forearm, HAND_IMAGE[1] * palm))
+    # Drawn as round-capped thick lines (every pixel within its radius of a bone) into a mask over their box,
+    # where each point looks up its pixel: a per-point distance to 25 segments costs ten times as much.
+    ends = np.array([e for a, b, _ in bones for e in (a, b)])
+    reach = np.ceil(max(radius for _, _, radius in bones)) + 1
+    lo, hi = np.floor(ends.min(axis=0) - reach).astype(int), np.ceil(ends.max(axis=0) + reach).astype(int)
+    mask = np.zeros((hi[1] - lo[1] + 1, hi[0] - lo[0] + 1), np.uint8)
+    for a, b, radius in bones:
+        cv2.line(mask, tuple(np.round(16 * (a - lo)).astype(int).tolist()),
+                 tuple(np.round(16 * (b - lo)).astype(int).tolist()), 1, max(1, 2 * int(radius)), cv2.LINE_8, 4)
+    q = np.round(geo.project(points, None, K)[0]).astype(int) - lo
+    inside = np.all((q >= 0) & (q < [mask.shape[1], mask.shape[0]]), axis=1)
     out = np.ones(len(points), bool)
-    r = HAND_IMAGE[0] * palm
-    box = np.all((uv > px.min(axis=0) - r) & (uv < px.max(axis=0) + r), axis=1)
-    bones = np.array(BONES + ((0, 9), (0, 13), (1, 5)))  # and across the palm
-    out[box] = _segment_distance(uv[box], px[bones[:, 0]], px[bones[:, 1]]).min(axis=1) > r
-    away = back / max(np.linalg.norm(back), 1e-9)
-    arm = _near_segment(uv, px[0], px[0] + HAND_IMAGE[2] * palm * away, HAND_IMAGE[1] * palm)
-    return out & ~arm
+    out[inside] = mask[q[inside, 1], q[inside, 0]] == 0
+    return out
 
 
 def seen_through(model_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

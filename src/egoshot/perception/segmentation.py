@@ -26,7 +26,7 @@ def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndar
 
 def colors_at(points: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(P, 3) colours in [0, 1] of the camera-frame ``points`` where they project into ``rgb`` (H, W, 3)."""
-    uv = np.rint(geo.project(points, np.eye(4), K)[0]).astype(int)
+    uv = np.rint(geo.project(points, None, K)[0]).astype(int)
     u, v = np.clip(uv[:, 0], 0, rgb.shape[1] - 1), np.clip(uv[:, 1], 0, rgb.shape[0] - 1)
     return rgb[v, u, :3] / 255.0
 
