@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--task", default="pull-drawer")

@@ -175,6 +175,29 @@ def test_the_hand_and_forearm_the_image_shows_are_not_static_scene():
     assert out.tolist() == [False] * len(hand) + [True] * len(scene)
 
 
+def test_the_drawn_hand_region_is_the_bones_dilated_to_within_a_pixel():
+    """The region is drawn, not measured: every pixel more than 1.5 px from its edge is on the side that
+    its distance to the bones (HAND_IMAGE radii) says, for hands of any size, place and pose."""
+    from egoshot.data.extract import BONES, HAND_IMAGE, _segment_distance, outside_hand_image
+
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    v, u = np.mgrid[0:480, 0:640].reshape(2, -1).astype(float)
+    points = np.stack([(u - 320) / 500, (v - 240) / 500, np.ones_like(u)], axis=1)  # at 1 m, on pixel centres
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        kp = rng.uniform([100, 100], [540, 380]) + rng.normal(0, rng.uniform(15, 50), (21, 2))
+        back = kp[0] - kp[9]
+        palm = max(np.linalg.norm(back), 1.6 * np.linalg.norm(kp[5] - kp[17]), 1.0)
+        bones = np.array(BONES + ((0, 9), (0, 13), (1, 5)))
+        margin = _segment_distance(np.stack([u, v], 1), kp[bones[:, 0]], kp[bones[:, 1]]).min(axis=1) \
+            - HAND_IMAGE[0] * palm
+        arm = _segment_distance(np.stack([u, v], 1), kp[0], kp[0] + HAND_IMAGE[2] * palm * back / np.linalg.norm(back))
+        margin = np.minimum(margin, arm[:, 0] - HAND_IMAGE[1] * palm)  # < 0: the hand's
+        clear = np.abs(margin) > 1.5
+        assert np.array_equal(outside_hand_image(points, kp, K)[clear], margin[clear] > 0)
+        assert (margin < 0).sum() > 1000  # a hand, not an empty test
+
+
 def test_a_grasp_whose_rotation_is_an_outlier_is_turned_as_its_last_frames_at_the_object():
     """The fingertips' rotation in one frame can be far off; the object carried from that frame keeps
     it.  A grasp frame 100 deg off the medoid of the gripper's last rotations at the object (4 frames

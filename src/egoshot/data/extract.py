@@ -134,7 +134,8 @@ def outside_hand_image(points: np.ndarray, keypoints_px: np.ndarray, K: np.ndarr
     forearm = px[0] + HAND_IMAGE[2] * palm * back / max(np.linalg.norm(back), 1e-9)
     bones.append((px[0], forearm, HAND_IMAGE[1] * palm))
     # Drawn as round-capped thick lines (every pixel within its radius of a bone) into a mask over their box,
-    # where each point looks up its pixel: a per-point distance to 25 segments costs ten times as much.
+    # where each point looks up its pixel (within a pixel of each point's distance to 25 segments, in a third
+    # of the time).
     ends = np.array([e for a, b, _ in bones for e in (a, b)])
     reach = np.ceil(max(radius for _, _, radius in bones)) + 1
     lo, hi = np.floor(ends.min(axis=0) - reach).astype(int), np.ceil(ends.max(axis=0) + reach).astype(int)

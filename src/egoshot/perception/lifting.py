@@ -28,7 +28,7 @@ def lift_keypoints(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, radius: int
     uv = np.asarray(uv, float).reshape(-1, 2)
     iu, iv = np.round(uv).astype(int).T
     inside = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-    # Every keypoint's patch at once (N, (2 radius + 1)^2); holes and what lies beyond the image are NaN.
+    # Every keypoint's patch at once (N, (2 radius + 1)^2); holes and what lies beyond the image sort last (inf).
     step = np.arange(-radius, radius + 1)
     rows, cols = (iv[:, None] + step)[:, :, None], (iu[:, None] + step)[:, None, :]
     within = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
