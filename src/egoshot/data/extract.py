@@ -71,6 +71,8 @@ SCALE_FROM = 10  # the take's median is judged from its 10th lifted hand on; bef
 HAND_IMAGE = (0.25, 0.4, 3.0)  # the hand's region in the image, in palm lengths (wrist to middle knuckle,
 # in pixels): its bones dilated by 0.25, and its forearm a band 0.4 each side of its axis, 3 long (a forearm
 # is about 2.7 palms; the band follows the palm's foreshortening)
+ODOMETRY_SAMPLE = 4  # the camera's motion from every 4th scene point: a few still in each 1.25 cm voxel, and
+# the static scene's masks cost a quarter (measured: 9.4 -> 11.8 frames/s, the scores as before; README)
 BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20))
 
@@ -286,7 +288,7 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                     continue
                 plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
                 trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
-                rest = hand_points(scene, kp)[1]
+                rest = hand_points(scene, kp)[1][::ODOMETRY_SAMPLE]
                 rest = rest[outside_hand_image(rest, hands[0].keypoints, K)]
                 odometry = SceneOdometry(rest, colors_at(rest, rgb, K))
                 state = _Tracking(trackers, odometry, plane)
@@ -383,14 +385,15 @@ class _Tracking:
         pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0) if kp is not None else None
         pulling = pinch is not None and any(p is not None for p in self.part)
         # What moves with the hand is not the static scene: the hand as the image shows it,
-        static = np.ones(len(rest), bool) if kp_px is None else outside_hand_image(rest, kp_px, K)
+        sample = rest[::ODOMETRY_SAMPLE]
+        static = np.ones(len(sample), bool) if kp_px is None else outside_hand_image(sample, kp_px, K)
         if pulling:  # what the fingers pull or lift,
-            static &= np.linalg.norm(rest - pinch, axis=1) > MOVING_PART
+            static &= np.linalg.norm(sample - pinch, axis=1) > MOVING_PART
         for k, tr in enumerate(self.trackers):  # and what they carry (about where it was, if the hand is unseen)
             if self.held[k] is not None:
                 T, margin = (tr.T, CARRIED) if T_grip is None else (T_grip @ self.held[k], CARRIED_MARGIN)
-                static &= np.linalg.norm(rest - T[:3, 3], axis=1) > tr.radius + margin
-        still = rest[static]
+                static &= np.linalg.norm(sample - T[:3, 3], axis=1) > tr.radius + margin
+        still = sample[static]
         T_cam_ref = self.odometry.update(still, colors_at(still, rgb, K))
         if T_cam_ref is None:
             return False
