@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from egoshot.geometry import project
+from egoshot.geometry import project, skew
 
 # A keypoint is a joint centre inside the hand; the depth camera sees the skin in front of it: about
 # a finger's radius for finger joints, half the palm's thickness for the wrist and the knuckles.
@@ -81,7 +81,7 @@ def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np
     was = None if previous is None else previous.mean(axis=0) - shape.mean(axis=0)
     weight = (np.sqrt(conf) / sigma_px)[:, None]
     f = np.array([K[0, 0], K[1, 1]])
-    shape_skew = np.cross(shape[:, :, None], np.eye(3)[None], axis=1)  # [s]x per keypoint: (21, 3, 3)
+    shape_skew = np.stack([skew(s) for s in shape])  # [s]x per keypoint: (21, 3, 3)
 
     def placed(x):
         R, J_r = _exp_so3(x[:3])
@@ -116,7 +116,7 @@ def lift_hand(uv: np.ndarray, shape: np.ndarray | None, depth: np.ndarray, K: np
 def _exp_so3(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rotation exp([w]x) and its right Jacobian J_r: R(w + d) = R(w) exp([J_r d]x) to first order."""
     theta = float(np.linalg.norm(w))
-    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    W = skew(w)
     if theta < 1e-8:
         return np.eye(3) + W, np.eye(3) - W / 2
     a, b = np.sin(theta) / theta, (1 - np.cos(theta)) / theta ** 2
