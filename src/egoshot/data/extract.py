@@ -142,9 +142,12 @@ def outside_hand_image(points: np.ndarray, keypoints_px: np.ndarray, K: np.ndarr
     reach = np.ceil(max(radius for _, _, radius in bones)) + 1
     lo, hi = np.floor(ends.min(axis=0) - reach).astype(int), np.ceil(ends.max(axis=0) + reach).astype(int)
     mask = np.zeros((hi[1] - lo[1] + 1, hi[0] - lo[0] + 1), np.uint8)
+
+    def fixed(p):  # a pixel position in the mask, with 4 fractional bits (cv2.line's shift=4)
+        return tuple(np.round(16 * (p - lo)).astype(int).tolist())
+
     for a, b, radius in bones:
-        cv2.line(mask, tuple(np.round(16 * (a - lo)).astype(int).tolist()),
-                 tuple(np.round(16 * (b - lo)).astype(int).tolist()), 1, max(1, 2 * int(radius)), cv2.LINE_8, 4)
+        cv2.line(mask, fixed(a), fixed(b), 1, max(1, 2 * int(radius)), cv2.LINE_8, 4)
     q = np.round(geo.project(points, None, K)[0]).astype(int) - lo
     inside = np.all((q >= 0) & (q < [mask.shape[1], mask.shape[0]]), axis=1)
     out = np.ones(len(points), bool)
