@@ -47,6 +47,7 @@ def test_fine_env_follows_the_gym_api_and_pays_the_formula(world):
 
 def test_the_fine_target_is_the_keypose_where_the_sphere_reaches_it_else_the_coarse_target(world):
     env, ex = world
+    env.reset(seed=5)  # its own episode: run alone (as pytest-xdist may), the world was never reset
     ex.reset(env)
     key = ex.T_world[ex.reference] @ ex._keypose()
     for off, reached in ((0.03, True), (0.08, False)):
