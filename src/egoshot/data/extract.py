@@ -11,8 +11,8 @@ The steps (core paper sec. 4.1; interaction-centric paper sec. III-A..C):
    hand.  The camera's motion comes from the static scene (robust ICP against keyframes), without
    the hand (its lifted bones, and its region in the image, forearm included), without what the
    hand moves, and without the places that what it moved has left; objects stay put in that world
-   unless a portable one is held (then it moves with the hand), and get small ICP corrections where
-   the hand is away from them.
+   unless a portable one is held (then it moves with the hand); a portable one gets small ICP
+   corrections where the hand is away from it (a fixed one is held by the static scene itself).
 3. Object-relative motion: T_obj_gripper = T_cam_obj^-1 T_cam_gripper per frame, so the camera's
    motion cancels; it is smoothed without lag (centred filters, never across an event).
 4. Keyframes where the observed surface of the thumb and index tips comes within 5 mm of an
@@ -341,8 +341,10 @@ class _Tracking:
 
     The camera's motion comes from the static scene (``SceneOdometry``).  An object stays where it is
     in the first camera's frame (the world) unless the fingers hold it and it is portable: then it
-    moves with the hand.  Where the hand is away from an object, ICP corrects its pose a little (it
-    may have been moved unseen).  A released object is put down upright and may be
+    moves with the hand.  Where the hand is away from a portable object, ICP corrects its pose a little
+    (it may have been moved unseen).  A fixed one is not corrected: the odometry's static scene holds it
+    already, and its own ICP only jitters (a cabinet whose drawer is out: +-5-19 mm a frame along the
+    pull, doubling the gripper's error in pull-drawer-1-shaky).  A released object is put down upright and may be
     corrected more, once: its carried pose holds the hand's rotation noise times the lever arm.
     """
 
@@ -406,8 +408,7 @@ class _Tracking:
             if self.held[k] is not None and T_grip is not None:
                 self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_grip @ self.held[k]
             T = T_cam_ref @ self.T_ref_obj[k]
-            near_hand = tr.near(hand, T)
-            if self.held[k] is None and not len(near_hand):
+            if tr.portable and self.held[k] is None and not len(tr.near(hand, T)):  # a fixed one: see the docstring
                 points = rest if masks is None else backproject(depth, K, config.depth_stride,
                                                                 masks == int(tr.name.split("_")[1]))
                 near = tr.near(points, T)
