@@ -198,13 +198,14 @@ def test_the_drawn_hand_region_is_the_bones_dilated_to_within_a_pixel():
         assert (margin < 0).sum() > 1000  # a hand, not an empty test
 
 
-def test_a_grasp_whose_rotation_is_an_outlier_is_turned_as_its_last_frames_at_the_object():
-    """The fingertips' rotation in one frame can be far off; the object carried from that frame keeps
-    it.  A grasp frame 100 deg off the medoid of the gripper's last rotations at the object (4 frames
-    within a few deg of each other) takes the medoid's, with its own pinch position; one 10 deg off
-    keeps its own, as does one with no frames at the object before it."""
+def test_a_grasp_is_turned_and_placed_as_its_last_frames_at_the_object():
+    """The fingertips' pose in one frame can be far off; the object carried from that frame keeps it.
+    A grasp frame 100 deg off the medoid of the gripper's last rotations at the object (4 frames within
+    a few deg of each other) takes the medoid's; one 10 deg off keeps its own.  Its place is the median
+    of the pinch's last 3 frames at the object: a pinch 2 cm off its neighbours moves it by none of that.
+    With no frames at the object before it, a grasp is the frame's own."""
     from egoshot import geometry as geo
-    from egoshot.data.extract import _Tracking
+    from egoshot.data.extract import GRASP_FRAMES, _Tracking
     from egoshot.perception.tracking import ObjectTracker
 
     rng = np.random.default_rng(0)
@@ -215,12 +216,35 @@ def test_a_grasp_whose_rotation_is_an_outlier_is_turned_as_its_last_frames_at_th
     for i in range(10, 14):
         turn = geo.axis_angle_to_matrix(np.radians(1.5) * rng.normal(size=3))
         tracking.at_object[0].append((i, geo.make_T(R_obj_grip @ turn, [0.0, 0.0, 0.05 - 0.005 * (i - 10)])))
-    take = geo.make_T(R_obj_grip @ geo.axis_angle_to_matrix([0.0, 0.0, np.radians(100)]), [0.002, 0.0, 0.03])
+    take = geo.make_T(R_obj_grip @ geo.axis_angle_to_matrix([0.0, 0.0, np.radians(100)]), [0.02, 0.0, 0.03])
     tracking.at_object[0].append((14, take))
     T_obj_grip = np.linalg.inv(tracking._grasp(0, 14, T_cam_obj @ take))
     assert np.degrees(geo.rotation_angle(T_obj_grip[:3, :3].T @ R_obj_grip)) < 5
-    assert np.allclose(T_obj_grip[:3, 3], take[:3, 3])
-    near = geo.make_T(R_obj_grip @ geo.axis_angle_to_matrix([0.0, 0.0, np.radians(10)]), [0.002, 0.0, 0.03])
-    assert np.allclose(np.linalg.inv(tracking._grasp(0, 14, T_cam_obj @ near)), near)
+    assert GRASP_FRAMES == 3 and np.allclose(T_obj_grip[:3, 3], [0.0, 0.0, 0.035])  # frames 12-14's median
+    near = geo.make_T(R_obj_grip @ geo.axis_angle_to_matrix([0.0, 0.0, np.radians(10)]), [0.02, 0.0, 0.03])
+    T_obj_grip = np.linalg.inv(tracking._grasp(0, 14, T_cam_obj @ near))
+    assert np.allclose(T_obj_grip[:3, :3], near[:3, :3]) and np.allclose(T_obj_grip[:3, 3], [0.0, 0.0, 0.035])
     tracking.at_object[0].clear()
     assert np.allclose(np.linalg.inv(tracking._grasp(0, 14, T_cam_obj @ take)), take)
+
+
+def test_an_object_the_hand_comes_back_holding_is_measured_again_before_the_grasp():
+    """A hand that comes into view already holding an object may have moved it unseen: ``_remeasure``
+    finds it where the scene shows it (1.5 cm off, turned 5 deg), and the grasp is taken against that."""
+    from egoshot import geometry as geo
+    from egoshot.data.extract import _Tracking
+    from egoshot.perception.tracking import ObjectTracker
+
+    rng = np.random.default_rng(1)
+    size = np.array([0.04, 0.06, 0.10])  # a box's surface, standing on the table (z = 0 in its frame)
+    faces = rng.uniform(-0.5, 0.5, (6000, 3)) * size
+    axis = rng.integers(0, 3, len(faces))
+    faces[np.arange(len(faces)), axis] = np.sign(rng.normal(size=len(faces))) * size[axis] / 2
+    box = faces[faces[:, 2] > -size[2] / 2] + [0, 0, size[2] / 2]
+    T_cam_obj = geo.make_T(geo.axis_angle_to_matrix([np.pi / 2 + 0.3, 0.0, 0.2]), [0.02, 0.05, 0.55])
+    tracking = _Tracking([ObjectTracker("tube", geo.transform_points(T_cam_obj, box), T_cam_obj)], None, None)
+    tracking.at_object[0].append((3, np.eye(4)))
+    moved = T_cam_obj @ geo.make_T(geo.axis_angle_to_matrix([0.0, 0.0, np.radians(5)]), [0.012, -0.009, 0.0])
+    tracking._remeasure(0, geo.transform_points(moved, box), np.eye(4))
+    assert np.linalg.norm(tracking.trackers[0].T[:3, 3] - moved[:3, 3]) < 0.002
+    assert np.allclose(tracking.T_ref_obj[0], tracking.trackers[0].T) and not tracking.at_object[0]

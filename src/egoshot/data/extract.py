@@ -63,6 +63,8 @@ TAKEN_SHARE, TAKEN_WITHIN = 0.6, 60  # an object this much seen through within 2
 STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
 STEADY_FRAMES, GRASP_OUTLIER = 5, np.radians(30)  # a grasp's rotation is judged against the gripper's last
 # 5 frames at the object (their rotations 8-16 deg apart in a synthetic pour)
+GRASP_FRAMES = 3  # a grasp's place is the median of the pinch's last 3 frames at the object: one frame's can
+# be 2 cm off (in a synthetic pour, 1.7 cm in height, its neighbours 0.5), and more frames lag the arrival
 GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
 SCALE_BAND = (0.65, 1.25)  # a lifted hand projecting outside this share of its detected size (against the
 # take's median: the detector's metric shape is an average hand, not this one) was put on the wrong surface:
@@ -373,14 +375,29 @@ class _Tracking:
         """T_gripper_obj of a grasp of object k in frame i: the gripper as the pinch is, unless its rotation
         is an outlier among its last frames at the object (over GRASP_OUTLIER from their medoid): then
         turned as the medoid.  One frame's rotation from the fingertips can be far off (101 deg in a
-        synthetic pour, its neighbours 8-16), and a carried object keeps it."""
+        synthetic pour, its neighbours 8-16), and a carried object keeps it; so does its place, which is
+        the median of the last GRASP_FRAMES."""
         T_obj_grip = np.linalg.inv(self.trackers[k].T) @ T_grip
-        recent = [T[:3, :3] for j, T in self.at_object[k] if i - j <= STAY_GAP]
+        recent = [T for j, T in self.at_object[k] if i - j <= STAY_GAP]
         if len(recent) >= 3:
-            medoid = min(recent, key=lambda a: sum(geo.rotation_distance(a, b) for b in recent))
+            rotations = [T[:3, :3] for T in recent]
+            medoid = min(rotations, key=lambda a: sum(geo.rotation_distance(a, b) for b in rotations))
             if geo.rotation_distance(medoid, T_obj_grip[:3, :3]) > GRASP_OUTLIER:
                 T_obj_grip = geo.make_T(medoid, T_obj_grip[:3, 3])
+        if len(recent) >= GRASP_FRAMES:
+            T_obj_grip[:3, 3] = np.median([T[:3, 3] for T in recent[-GRASP_FRAMES:]], axis=0)
         return np.linalg.inv(T_obj_grip)
+
+    def _remeasure(self, k: int, rest: np.ndarray, T_cam_ref: np.ndarray) -> None:
+        """Object k's pose by ICP against the scene (``rest``, the hand removed), corrected by up to
+        RELEASE_STEP: a hand that comes into view already holding it may have moved it unseen (3.4 cm in
+        a synthetic insert-tube, where the grasp then kept that offset through the carry)."""
+        tr = self.trackers[k]
+        near = tr.near(rest, tr.T)
+        near = near[geo.transform_points(np.linalg.inv(tr.T), near)[:, 2] > TABLE_CLEARANCE]
+        if tr.update(near, tr.T, max_step=RELEASE_STEP):
+            self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ tr.T
+            self.at_object[k].clear()  # the pinch's places at it were measured against the old pose
 
     def step(self, depth, scene, rgb, K, kp, kp_px, masks, config, i, dist) -> bool:
         """Frame i (scene: its points within reach; kp: the lifted hand, kp_px: the detected one); False
@@ -460,6 +477,8 @@ class _Tracking:
             grips = k == nearest and dist[k, i] < config.hold_distance and not any(
                 self.held[j] is not None or self.part[j] is not None for j in range(len(self.trackers)) if j != k)
             if grips and tr.portable and self.held[k] is None:
+                if not any(0 < i - j <= STAY_GAP for j, _ in self.at_object[k]):  # it arrived unseen
+                    self._remeasure(k, rest, T_cam_ref)
                 self._take(k, self._grasp(k, i, T_grip))
             elif grips and not tr.portable and self.part[k] is None:
                 model = tr.points_cam()
