@@ -51,7 +51,9 @@ MAX_RANGE = 1.5  # m: depth beyond this is the room, not the task
 FAR = 0.15  # m: distances are capped here (no hand near the object counts as this far)
 FINGER_RADIUS = 0.008  # m: a fingertip keypoint is the joint centre, this far inside the skin
 TABLE_CLEARANCE = 0.008  # m: points this low in an object's frame are the table it stands on
-ON_MODEL = 0.003  # m: a scene point this close to an object's model is the object
+ON_MODEL = 0.005  # m: a scene point this close to an object's model is the object (3 mm let the depth noise of
+# a lid under fingers hovering 2 cm above it read as a gap of 1-3 mm: a grasp 200 frames early; 7 mm hides
+# fingertips at contact: closes 9 frames late)
 HAND_CLEARANCE = 0.025  # m: scene points this close to the hand's keypoints or bones are the hand
 FOREARM = (0.30, 0.05)  # m: length and radius of the forearm behind the wrist, removed like the hand
 MOVING_PART = 0.15  # m: while the fingers hold a fixed object, the scene this near them may move with them
@@ -176,7 +178,7 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model: cKDTree
     surface of the thumb's and the index finger's tips -- the larger of the two, since a pinch needs
     both -- robust to stray points.
 
-    Hand points that lie on the model (within a voxel) are the object itself, seen between the
+    Hand points that lie on the model (within ON_MODEL: its depth noise) are the object itself, seen between the
     fingers; those at the table (the object frame's z = 0) are the table.  A fingertip with no
     point off the model is hidden (inf: no evidence).
     """
