@@ -230,7 +230,8 @@ def test_a_grasp_is_turned_and_placed_as_its_last_frames_at_the_object():
 
 def test_an_object_the_hand_comes_back_holding_is_measured_again_before_the_grasp():
     """A hand that comes into view already holding an object may have moved it unseen: ``_remeasure``
-    finds it where the scene shows it (1.5 cm off, turned 5 deg), and the grasp is taken against that."""
+    finds it where the scene shows it (1.5 cm off, turned 5 deg), and forgets the pinch's places at it,
+    which were measured against the old pose."""
     from egoshot import geometry as geo
     from egoshot.data.extract import _Tracking
     from egoshot.perception.tracking import ObjectTracker

@@ -178,9 +178,9 @@ def hand_object_distance(hand: np.ndarray, kp: np.ndarray | None, model: cKDTree
     surface of the thumb's and the index finger's tips -- the larger of the two, since a pinch needs
     both -- robust to stray points.
 
-    Hand points that lie on the model (within ON_MODEL: its depth noise) are the object itself, seen between the
-    fingers; those at the table (the object frame's z = 0) are the table.  A fingertip with no
-    point off the model is hidden (inf: no evidence).
+    Hand points that lie on the model (within ON_MODEL: its depth noise) are the object itself, seen
+    between the fingers; those at the table (the object frame's z = 0) are the table.  A fingertip with
+    no point off the model is hidden (inf: no evidence).
     """
     if kp is None or len(hand) == 0:
         return np.inf
@@ -348,8 +348,8 @@ class _Tracking:
     moves with the hand.  Where the hand is away from a portable object, ICP corrects its pose a little
     (it may have been moved unseen).  A fixed one is not corrected: the odometry's static scene holds it
     already, and its own ICP only jitters (a cabinet whose drawer is out: +-5-19 mm a frame along the
-    pull, doubling the gripper's error in pull-drawer-1-shaky).  A released object is put down upright and may be
-    corrected more, once: its carried pose holds the hand's rotation noise times the lever arm.
+    pull, doubling the gripper's error in pull-drawer-1-shaky).  A released object is put down upright
+    and may be corrected more, once: its carried pose holds the hand's rotation noise times the lever arm.
     """
 
     def __init__(self, trackers: list[ObjectTracker], odometry: SceneOdometry, plane: Plane):
