@@ -159,6 +159,16 @@ def outside_hand_image(points: np.ndarray, keypoints_px: np.ndarray, K: np.ndarr
     return out
 
 
+def odometry_sample(rest: np.ndarray, keypoints_px: np.ndarray | None, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(every ODOMETRY_SAMPLE-th of the scene points ``rest`` the lifted hand left, which of them lie
+    outside the hand's image region): the camera's motion is measured on these (all of them where no hand
+    was detected)."""
+    sample = rest[::ODOMETRY_SAMPLE]
+    if keypoints_px is None:
+        return sample, np.ones(len(sample), bool)
+    return sample, outside_hand_image(sample, keypoints_px, K)
+
+
 def seen_through(model_cam: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(gone, in_view) per model point (camera frame): gone where the depth lies well behind it -- that
     part has moved away (an opened lid, a pulled drawer front, an object picked up) and fingers near
@@ -295,9 +305,8 @@ def extract(rec_path: str | Path, config: ExtractConfig = ExtractConfig(), progr
                     continue
                 plane, found = _segment_objects(rec, i, depth, K, kp, masks, config)
                 trackers = [ObjectTracker(name, cloud, object_frame(cloud, plane)) for name, cloud in found]
-                rest = hand_points(scene, kp)[1][::ODOMETRY_SAMPLE]
-                rest = rest[outside_hand_image(rest, hands[0].keypoints, K)]
-                odometry = SceneOdometry(rest, colors_at(rest, rgb, K))
+                sample, static = odometry_sample(hand_points(scene, kp)[1], hands[0].keypoints, K)
+                odometry = SceneOdometry(sample[static], colors_at(sample[static], rgb, K))
                 state = _Tracking(trackers, odometry, plane)
                 T_cam_objs = np.full((len(trackers), n, 4, 4), np.nan)
                 dist = np.full((len(trackers), n), np.inf)
@@ -390,15 +399,22 @@ class _Tracking:
             T_obj_grip[:3, 3] = np.median([T[:3, 3] for T in recent[-GRASP_FRAMES:]], axis=0)
         return np.linalg.inv(T_obj_grip)
 
-    def _remeasure(self, k: int, rest: np.ndarray, T_cam_ref: np.ndarray) -> None:
-        """Object k's pose by ICP against the scene (``rest``, the hand removed), corrected by up to
-        RELEASE_STEP: a hand that comes into view already holding it may have moved it unseen (3.4 cm in
-        a synthetic insert-tube, where the grasp then kept that offset through the carry)."""
+    def _correct(self, k: int, points: np.ndarray, T: np.ndarray, T_cam_ref: np.ndarray, max_step) -> bool:
+        """Object k's pose by ICP from the prediction T against the scene ``points`` about it (the hand
+        removed, the table left out), corrected by up to ``max_step``; False where it is not."""
         tr = self.trackers[k]
-        near = tr.near(rest, tr.T)
-        near = near[geo.transform_points(np.linalg.inv(tr.T), near)[:, 2] > TABLE_CLEARANCE]
-        if tr.update(near, tr.T, max_step=RELEASE_STEP):
-            self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ tr.T
+        near = tr.near(points, T)
+        near = near[geo.transform_points(np.linalg.inv(T), near)[:, 2] > TABLE_CLEARANCE]
+        if not tr.update(near, T, max_step=max_step):
+            return False
+        self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ tr.T
+        return True
+
+    def _remeasure(self, k: int, rest: np.ndarray, T_cam_ref: np.ndarray) -> None:
+        """Object k's pose against the scene (``rest``), corrected by up to RELEASE_STEP: a hand that comes
+        into view already holding it may have moved it unseen (3.4 cm in a synthetic insert-tube, where the
+        grasp then kept that offset through the carry)."""
+        if self._correct(k, rest, self.trackers[k].T, T_cam_ref, RELEASE_STEP):
             self.at_object[k].clear()  # the pinch's places at it were measured against the old pose
 
     def step(self, depth, scene, rgb, K, kp, kp_px, masks, config, i, dist) -> bool:
@@ -409,8 +425,7 @@ class _Tracking:
         pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0) if kp is not None else None
         pulling = pinch is not None and any(p is not None for p in self.part)
         # What moves with the hand is not the static scene: the hand as the image shows it,
-        sample = rest[::ODOMETRY_SAMPLE]
-        static = np.ones(len(sample), bool) if kp_px is None else outside_hand_image(sample, kp_px, K)
+        sample, static = odometry_sample(rest, kp_px, K)
         if pulling:  # what the fingers pull or lift,
             static &= np.linalg.norm(sample - pinch, axis=1) > MOVING_PART
         for k, tr in enumerate(self.trackers):  # and what they carry (about where it was, if the hand is unseen)
@@ -430,10 +445,7 @@ class _Tracking:
             if tr.portable and self.held[k] is None and not len(tr.near(hand, T)):  # a fixed one: see the docstring
                 points = rest if masks is None else backproject(depth, K, config.depth_stride,
                                                                 masks == int(tr.name.split("_")[1]))
-                near = tr.near(points, T)
-                near = near[geo.transform_points(np.linalg.inv(T), near)[:, 2] > TABLE_CLEARANCE]
-                if tr.update(near, T, max_step=RELEASE_STEP if self.released[k] else MAX_STEP):
-                    self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ tr.T
+                if self._correct(k, points, T, T_cam_ref, RELEASE_STEP if self.released[k] else MAX_STEP):
                     self.released[k] = False
             tr.hold(T_cam_ref @ self.T_ref_obj[k])
         models = []
