@@ -29,11 +29,12 @@ def one(task: str, seed: int, motion: str, tmp: str) -> dict:
     from egoshot.sim.egocentric import SynthConfig, synthesize
 
     rec = Path(tmp) / f"{task}-{seed}-{motion}"
-    synthesize(SynthConfig(task=task, seed=seed, camera_motion=motion), rec, progress=False)
+    if not (rec / "truth").is_dir():  # one kept by an earlier --keep is extracted again, not re-synthesised
+        synthesize(SynthConfig(task=task, seed=seed, camera_motion=motion), rec, progress=False)
     row = {"task": task, "seed": seed, "motion": motion}
     try:
         demo = extract(rec, ExtractConfig(hands="simulated", seed=seed), progress=False)
-        demo.save(rec.with_suffix(".demo"))
+        demo.save(rec.with_suffix(".demo"), force=True)
         s = score_extraction(rec.with_suffix(".demo"), rec)
         row.update({k: s[k] for k in ("object", "gripper_position_rmse_m", "approach_position_rmse_m",
                                        "gripper_rotation_error_deg", "events_in_order", "event_error_frames",
@@ -51,10 +52,14 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
     ap.add_argument("--motions", nargs="*", choices=CAMERA_MOTIONS, default=list(CAMERA_MOTIONS))
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--keep", type=Path, help="keep the recordings and demos in this folder (about 100 MB each); "
+                    "recordings already there are extracted again, not synthesised again")
     args = ap.parse_args()
     grid = [(t, s, m) for t in args.tasks for s in args.seeds for m in args.motions]
     with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(args.jobs) as pool:
-        rows = list(pool.map(one, *zip(*grid), [tmp] * len(grid)))
+        folder = args.keep or tmp
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        rows = list(pool.map(one, *zip(*grid), [str(folder)] * len(grid)))
     ok = [r for r in rows if "error" not in r]
 
     def stat(key, fn):
