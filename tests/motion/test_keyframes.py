@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from egoshot.motion.keyframes import change_points, closed_status, gripper_events, interaction_segments
+from egoshot.motion.keyframes import (SegmentConfig, change_points, closed_status, gripper_events,
+                                      interaction_segments)
 
 
 def _pinch_distances(rng):
@@ -54,7 +55,7 @@ def test_closed_status_is_true_between_close_and_open():
 def test_change_points_find_a_step_within_two_samples(at):
     """PELT finds exactly one change point, within 2 samples of a clear step in one of three channels."""
     s = np.random.default_rng(1).normal(0, 0.01, (200, 3))
-    s[at:, 1] += 1.0  # the angular speed jumps by 1 rad/s
+    s[at:, 0] += 0.1  # the hand speed jumps by 0.1 m/s
     cps = change_points(s)
     assert len(cps) == 1 and abs(cps[0] - at) <= 2, cps
 
@@ -77,12 +78,13 @@ def test_interaction_segments_start_at_the_last_change_point_before_the_goal():
 
 
 def test_a_change_point_just_before_the_goal_is_the_goals_own():
-    """PELT puts the goal's own change (the gap opening) a frame or two before it: that starts no
+    """PELT puts the goal's own change (the gap opening) a few frames before it: that starts no
     segment, so the start does not flip by the whole interaction as the change moves by a frame."""
     events = [{"frame": 50, "event": "open"}]
-    for cp in (48, 49):
+    margin = SegmentConfig.goal_margin
+    for cp in range(50 - margin + 1, 50):
         assert interaction_segments(events, np.array([20, cp]), first_frame=0)[0]["start"] == 20
-    assert interaction_segments(events, np.array([20, 47]), first_frame=0)[0]["start"] == 47
+    assert interaction_segments(events, np.array([20, 50 - margin]), first_frame=0)[0]["start"] == 50 - margin
     assert interaction_segments(events, np.array([20, 49]), 0, goal_margin=0)[0]["start"] == 49
 
 

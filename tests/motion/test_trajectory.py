@@ -3,7 +3,8 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from egoshot.motion.trajectory import directional_actions, hampel, runs, smooth, smooth_poses, smooth_series
+from egoshot.motion.trajectory import (directional_actions, hampel, runs, smooth, smooth_poses, smooth_series,
+                                       window_velocities)
 
 
 def test_runs_split_at_gaps_and_breaks():
@@ -109,3 +110,22 @@ def test_directional_actions_recover_a_constant_twist():
     assert np.allclose(a[moving, :3], v, atol=1e-9) and np.allclose(a[moving, 3:6], w, atol=1e-9)
     assert np.all(a[[9, 16], :6] == 0)  # before the gap and at the end
     assert np.array_equal(a[:, 6], closed.astype(float))
+
+
+def test_window_velocities_are_the_twist_across_missed_frames_and_steadier_than_differences():
+    """A constant twist: exact at every sample, those before a gap too; on a jittered pose, the
+    slope's speed errs far less than a frame-to-frame difference's."""
+    fps, v, w = 30.0, np.array([0.1, -0.05, 0.02]), np.array([0.4, 0.2, -0.6])
+    frames = np.r_[np.arange(40), np.arange(43, 80)]
+    T = np.tile(np.eye(4), (len(frames), 1, 1))
+    R = Rotation.from_rotvec([0.3, -0.2, 1.0])
+    for i, f in enumerate(frames):
+        T[i, :3, :3] = (Rotation.from_rotvec(w * f / fps) * R).as_matrix()
+        T[i, :3, 3] = v * f / fps
+    vel = window_velocities(T, frames, fps, half=4)
+    assert np.allclose(vel[:, :3], v, atol=1e-9) and np.allclose(vel[:, 3:], w, atol=1e-6)
+    noisy = T.copy()
+    noisy[:, :3, 3] += np.random.default_rng(0).normal(0, 0.002, (len(T), 3))  # 2 mm of jitter
+    slope = np.linalg.norm(window_velocities(noisy, frames, fps, half=4)[:, :3] - v, axis=1)
+    diff = np.linalg.norm(directional_actions(noisy, frames, fps, np.zeros(len(T)))[:-1, :3] - v, axis=1)
+    assert np.median(slope) < np.median(diff) / 4

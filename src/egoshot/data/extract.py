@@ -40,7 +40,7 @@ from egoshot.errors import UserError
 from egoshot.io import atomic_folder
 from egoshot.motion.gripper import INDEX_TIP, THUMB_TIP, gripper_from_hand
 from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, closed_status, gripper_events,
-                                      interaction_segments)
+                                      interaction_segments, interaction_signals)
 from egoshot.motion.trajectory import directional_actions, smooth_poses, smooth_series
 from egoshot.perception.lifting import apparent_scale, lift_hand
 from egoshot.perception.segmentation import Plane, backproject, cluster_objects, colors_at, fit_table
@@ -547,8 +547,8 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     width = smooth_series(width[:, None], frames, config.smoothing_window, breaks)[:, 0]
     closed = closed_status(frames, events)
     actions = directional_actions(T_obj_grip, frames, rec.fps, closed)
-    signals = np.column_stack([np.linalg.norm(actions[:, :3], axis=1), np.linalg.norm(actions[:, 3:6], axis=1),
-                               _tip_distance(T_obj_grip, width, trackers, order, T_cam_objs, frames)])
+    tip_distance = _tip_distance(T_obj_grip, width, trackers, order, T_cam_objs, frames)
+    signals = interaction_signals(T_obj_grip, frames, rec.fps, tip_distance, config.segments)
     cps = frames[change_points(signals, config.segments)]
     segments = interaction_segments(events, cps, int(frames[0]), config.segments.goal_margin)
 

@@ -24,7 +24,7 @@ import numpy as np
 from egoshot import __version__
 from egoshot import geometry as geo
 from egoshot.data.demo import Demo
-from egoshot.motion.keyframes import change_points, interaction_segments
+from egoshot.motion.keyframes import change_points, interaction_segments, interaction_signals
 from egoshot.motion.trajectory import directional_actions
 from egoshot.recording.format import CameraInfo, Intrinsics
 from egoshot.sim.env import CONTROL_DT, TaskEnv
@@ -149,9 +149,7 @@ def _record(env: TaskEnv, kind: str, seed: int) -> Demo | None:
     T_obj_gripper = T_main_world @ T_world_ee
     actions = directional_actions(T_obj_gripper, frames, fps, closed)
     distance = dist.min(axis=0)  # to the nearest object, as extraction measures it
-    signals = np.column_stack([np.linalg.norm(actions[:, :3], axis=1), np.linalg.norm(actions[:, 3:6], axis=1),
-                               distance])
-    cps = frames[change_points(signals)]
+    cps = frames[change_points(interaction_signals(T_obj_gripper, frames, fps, distance))]
     others = {n: T_main_world @ T_world[n] for n in order[1:]}
     demo_clouds = {"object": voxel_down(geo.transform_points(T_main_world[0], clouds[main]))}
     demo_clouds.update({n: voxel_down(geo.transform_points(T_main_world[0], clouds[n])) for n in order[1:]})

@@ -27,8 +27,8 @@ from egoshot.data.demo import Demo
 from egoshot.data.extract import FAR
 from egoshot.errors import UserError
 from egoshot.motion.gripper import gripper_from_hand
-from egoshot.motion.keyframes import EventConfig, SegmentConfig, change_points, gripper_events, interaction_segments
-from egoshot.motion.trajectory import directional_actions
+from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, gripper_events, interaction_segments,
+                                      interaction_signals)
 
 FOLLOWS = 0.03  # m: a tracked object follows a true one if their origins stay this close (median)
 
@@ -103,8 +103,7 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
     # Segments: PELT on the true signals, with the demo's settings, against the demo's segments.
     seg_config = SegmentConfig(**demo.meta.get("config", {}).get("segments", {}))
     true_dist = np.minimum(contact_gaps(truth)[1][:, f].min(axis=0), FAR)
-    act = directional_actions(G_true, f, demo.fps, np.zeros(len(f)))
-    signals = np.column_stack([np.linalg.norm(act[:, :3], axis=1), np.linalg.norm(act[:, 3:6], axis=1), true_dist])
+    signals = interaction_signals(G_true, f, demo.fps, true_dist, seg_config)
     true_segments = interaction_segments(truth_events, f[change_points(signals, seg_config)], int(f[0]),
                                          seg_config.goal_margin)
     seg_err = [abs(a["start"] - b["start"]) for a, b in zip(demo.segments, true_segments)] if kinds else []

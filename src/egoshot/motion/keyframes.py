@@ -11,9 +11,11 @@ and counts for nothing.  Each event is stamped at the first sample of its run (o
 missed just before that sample, in the middle of them).
 
 Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), w(t), d(t)] and
-takes t_s = the last change point before each goal frame t_g (here: every gripper event).  The goal
-makes its own change -- the hand stops at contact, the gap opens at release -- which PELT places a
-frame or two either side of the event; one just before it would start a segment of one or two
+takes t_s = the last change point before each goal frame t_g (here: every gripper event).  v and w
+are slopes over a few frames (``interaction_signals``): an extracted hand's frame-to-frame jitter,
+and the zero velocity a finite difference gives before every frame missed, were changes to PELT.
+The goal makes its own change -- the hand stops at contact, the gap opens at release -- which PELT
+places a few frames either side of the event; one just before it would start a segment of a few
 frames and flip the real start by the whole interaction as noise moves it by a frame.  So a change
 point counts as a segment's start only ``goal_margin`` frames or more before its goal.
 """
@@ -24,6 +26,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from egoshot.motion.trajectory import window_velocities
 
 
 @dataclass
@@ -44,12 +48,15 @@ class EventConfig:
 @dataclass
 class SegmentConfig:
     # Each signal in units of a typical change: hand speed (m/s), angular speed (rad/s), distance (m).
-    # Fixed physical scales, not the data's noise, so that clean and noisy signals segment alike.
-    scales: tuple[float, float, float] = (0.05, 0.5, 0.02)
-    penalty: float = 3.0  # PELT penalty per signal, in those units squared (larger = fewer changes)
+    # Fixed physical scales, not the data's noise, so that clean and noisy signals segment alike.  The
+    # angular one is large: a gripper turned from two fingertips 2-8 cm apart turns by about 1 rad/s
+    # of noise even over the slope's window, where the hand holds still.
+    scales: tuple[float, float, float] = (0.05, 2.0, 0.02)
+    penalty: float = 10.0  # PELT penalty per signal, in those units squared (larger = fewer changes)
     min_size: int = 8  # samples between change points
     model: str = "l2"
-    goal_margin: int = 3  # frames: a change point nearer before a goal than this is the goal's own
+    goal_margin: int = 8  # frames: a change point nearer before a goal than this is the goal's own
+    velocity_window: int = 4  # frames either side of a sample over which v and w are its slopes
 
 
 def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfig = EventConfig(),
@@ -152,6 +159,14 @@ def closed_status(frames: np.ndarray, events: list[dict]) -> np.ndarray:
     for e in events:
         closed[frames >= e["frame"]] = e["event"] == "close"
     return closed
+
+
+def interaction_signals(T_obj_gripper: np.ndarray, frames: np.ndarray, fps: float, distance: np.ndarray,
+                        config: SegmentConfig = SegmentConfig()) -> np.ndarray:
+    """S(t) = [v, w, d] (M, 3): the gripper's speed and angular speed in the object frame, slopes over
+    ``config.velocity_window`` frames either side, and its ``distance`` to the nearest object."""
+    vel = window_velocities(T_obj_gripper, frames, fps, config.velocity_window)
+    return np.column_stack([np.linalg.norm(vel[:, :3], axis=1), np.linalg.norm(vel[:, 3:], axis=1), distance])
 
 
 def change_points(signals: np.ndarray, config: SegmentConfig = SegmentConfig()) -> np.ndarray:

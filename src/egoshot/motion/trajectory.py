@@ -76,6 +76,25 @@ def smooth_poses(T: np.ndarray, frames: np.ndarray, window: int, breaks=()) -> n
     return out
 
 
+def window_velocities(T: np.ndarray, frames: np.ndarray, fps: float, half: int) -> np.ndarray:
+    """(M, 6): each sample's linear and angular velocity (in the frame of ``T``), the least-squares slope
+    of its position and of its rotation (as rotation vectors from its own) over the samples within
+    ``half`` frames of it, on the frames' times.  A finite difference follows a noisy pose's jitter (a
+    hand held still reads 0.07 m/s and 1.5 rad/s) and is undefined across frames missed; the slope is
+    neither.  A sample with no other within ``half`` frames has zero velocity."""
+    t = np.asarray(frames, float) / fps
+    out = np.zeros((len(T), 6))
+    for i in range(len(T)):
+        near = np.flatnonzero(np.abs(frames - frames[i]) <= half)
+        if len(near) < 2:
+            continue
+        dt = t[near] - t[i]
+        A = np.column_stack([dt, np.ones_like(dt)])
+        turn = Rotation.from_matrix(T[near, :3, :3] @ T[i, :3, :3].T).as_rotvec()
+        out[i] = np.linalg.lstsq(A, np.hstack([T[near, :3, 3], turn]), rcond=None)[0][0]
+    return out
+
+
 def directional_actions(T: np.ndarray, frames: np.ndarray, fps: float, closed: np.ndarray) -> np.ndarray:
     """(M, 7): the motion from each sample to the next per second -- linear velocity and angular
     velocity (both in the object frame, the frame of ``T``) -- and the gripper status (1 = closed).
