@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from egoshot import geometry as geo
@@ -25,8 +26,9 @@ def _table(rng, spacing=0.005):
     return pts + rng.normal(0, 0.001, pts.shape)
 
 
-def _box(rng, size, at=(0.0, 0.0), spacing=0.003, bottom=False):
-    """Surface points of a box of ``size`` (along E1, E2, N) standing on the table at ``at`` (E1, E2)."""
+def _box(rng, size, at=(0.0, 0.0), spacing=0.003, bottom=False, lift=0.0):
+    """Surface points of a box of ``size`` (along E1, E2, N) standing on the table at ``at`` (E1, E2), or
+    ``lift`` over it."""
     sx, sy, sz = size
     faces = []
     for axis, extent in enumerate(size):
@@ -37,7 +39,7 @@ def _box(rng, size, at=(0.0, 0.0), spacing=0.003, bottom=False):
             f[:, other[0]], f[:, other[1]], f[:, axis] = u.ravel(), v.ravel(), side
             faces.append(f)
     local = np.concatenate(faces) - [sx / 2, sy / 2, 0]
-    pts = C0 + (local[:, :1] + at[0]) * E1 + (local[:, 1:2] + at[1]) * E2 + local[:, 2:] * N
+    pts = C0 + (local[:, :1] + at[0]) * E1 + (local[:, 1:2] + at[1]) * E2 + (local[:, 2:] + lift) * N
     return pts + rng.normal(0, 0.0005, pts.shape)
 
 
@@ -62,6 +64,21 @@ def test_two_boxes_give_two_clusters_largest_first():
     clusters = cluster_objects(pts, fit_table(pts))
     assert len(clusters) == 2 and len(clusters[0]) > len(clusters[1])
     assert (clusters[0].mean(axis=0) - C0) @ E1 > 0.15 and (clusters[1].mean(axis=0) - C0) @ E1 < -0.15
+
+
+def test_a_knob_seen_apart_from_its_door_is_the_cabinets_a_part_beside_it_is_not():
+    """A cluster hanging over the table (a knob, its thin stem unseen) joins the cabinet it is 2.5 cm
+    from; an object standing on the table 3 cm from the cabinet stays an object of its own."""
+    rng = np.random.default_rng(3)
+    cabinet = _box(rng, (0.2, 0.2, 0.25), at=(0.1, 0.0))
+    knob = _box(rng, (0.03, 0.03, 0.03), at=(-0.04, 0.0), lift=0.18, bottom=True)
+    part = _box(rng, (0.04, 0.04, 0.05), at=(-0.05, 0.15))
+    pts = np.concatenate([_table(rng), cabinet, knob, part])
+    clusters = cluster_objects(pts, fit_table(pts))
+    assert len(clusters) == 2
+    big, small = clusters
+    assert np.median(cKDTree(big).query(knob)[0]) < 0.004  # the knob is in it (4 mm voxels)
+    assert np.linalg.norm(small.mean(axis=0) - part.mean(axis=0)) < 0.01
 
 
 def test_fit_table_needs_enough_points():

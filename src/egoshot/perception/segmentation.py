@@ -11,6 +11,9 @@ import numpy as np
 
 from egoshot import geometry as geo
 
+HANGING = 0.04  # m: a cluster whose lowest point is this far over the table does not stand on it
+ATTACHED = 0.05  # m: ...and is part of a standing cluster this near it
+
 
 def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndarray | None = None) -> np.ndarray:
     """Camera-frame points (P, 3) of the valid depth pixels, every ``stride``-th row and column."""
@@ -79,7 +82,28 @@ def cluster_objects(points: np.ndarray, plane: Plane, min_height: float = 0.008,
     cloud = to_cloud(above).voxel_down_sample(voxel)
     pts = np.asarray(cloud.points)
     labels = np.asarray(cloud.cluster_dbscan(eps=eps, min_points=4))
-    clusters = [pts[labels == k] for k in range(labels.max() + 1)]
+    clusters = _attach_hanging([pts[labels == k] for k in range(labels.max() + 1)], plane)
     # A small flat cluster is a mark or a seam on the table, not an object.
     return sorted((c for c in clusters if len(c) >= min_points and (len(c) >= 100 or np.ptp(plane.height(c)) > 0.004)),
                   key=len, reverse=True)
+
+
+def _attach_hanging(clusters: list[np.ndarray], plane: Plane) -> list[np.ndarray]:
+    """Clusters with each one that does not come down to the table (its lowest point over HANGING) joined
+    to the standing one it is within ATTACHED of: a door's knob, seen apart from the door across its thin
+    stem, is the cabinet's, not an object of its own that the hand could carry away."""
+    from scipy.spatial import cKDTree
+
+    standing = [c for c in clusters if plane.height(c).min() <= HANGING]
+    out = [c.copy() for c in standing]
+    trees = [cKDTree(c) for c in standing]
+    for c in clusters:
+        if plane.height(c).min() <= HANGING:
+            continue
+        gaps = [tree.query(c)[0].min() for tree in trees]
+        if gaps and min(gaps) <= ATTACHED:
+            j = int(np.argmin(gaps))
+            out[j] = np.concatenate([out[j], c])
+        else:
+            out.append(c)
+    return out
