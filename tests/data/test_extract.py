@@ -249,3 +249,28 @@ def test_an_object_the_hand_comes_back_holding_is_measured_again_before_the_gras
     tracking._remeasure(0, geo.transform_points(moved, box), np.eye(4))
     assert np.linalg.norm(tracking.trackers[0].T[:3, 3] - moved[:3, 3]) < 0.002
     assert np.allclose(tracking.T_ref_obj[0], tracking.trackers[0].T) and not tracking.at_object[0]
+
+
+def test_an_object_goes_with_a_hand_hidden_since_it_was_at_it_not_one_seen_elsewhere():
+    """A portable object gone from view went with the hand if the pinch was at it within TAKEN_WITHIN
+    frames, or later where the hand has not been seen AWAY from it since (hidden 400 frames, glimpsed
+    once 12 cm off: a mostly hidden hand's one glimpse can be that far off); not once it is seen away
+    in two samples in a row."""
+    from egoshot import geometry as geo
+    from egoshot.data.extract import AWAY, REACH, TAKEN_WITHIN, _Tracking
+    from egoshot.perception.tracking import ObjectTracker
+
+    rng = np.random.default_rng(2)
+    T_cam_obj = geo.make_T(np.eye(3), [0.0, 0.0, 0.6])
+    tracking = _Tracking([ObjectTracker("cup", rng.uniform(-0.03, 0.03, (300, 3)) + [0.0, 0.0, 0.6],
+                                        T_cam_obj)], odometry=None, plane=None)
+    assert not tracking._may_have_taken(0, 5)  # never reached
+    for i in range(10, 14):
+        tracking._pinch_seen(0, i, REACH / 2, T_cam_obj)
+    assert tracking._may_have_taken(0, 13 + TAKEN_WITHIN)
+    tracking._pinch_seen(0, 200, 0.12, T_cam_obj)
+    assert tracking._may_have_taken(0, 400)
+    tracking._pinch_seen(0, 401, AWAY * 1.5, T_cam_obj)
+    assert not tracking._may_have_taken(0, 402)
+    tracking._pinch_seen(0, 410, REACH / 2, T_cam_obj)  # back at it
+    assert tracking._may_have_taken(0, 411)

@@ -62,6 +62,9 @@ CARRIED_MARGIN = 0.02  # m: ...and within this of its bounding sphere where the 
 SEE_THROUGH = 0.02  # m: depth this far behind a model point shows it is no longer there
 REACH = 0.03  # m: a pinch point this close to an object's surface is at it (fingers on it, maybe hidden)
 TAKEN_SHARE, TAKEN_WITHIN = 0.6, 60  # an object this much seen through within 2 s of a reach is taken
+# (later too, where the hand has not been seen AWAY from it since: a hand hidden near an object, glimpsed
+# 6-8 cm off it, may still take it; open-box-1-calm's hand, hidden 400 frames, does)
+AWAY = 0.10  # m
 STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
 STEADY_FRAMES, GRASP_OUTLIER = 5, np.radians(30)  # a grasp's rotation is judged against the gripper's last
 # 5 frames at the object (their rotations 8-16 deg apart in a synthetic pour)
@@ -371,6 +374,9 @@ class _Tracking:
         self.reached: list[tuple[int, int, np.ndarray] | None] = [None] * len(trackers)
         # (first frame, last frame, T_gripper_obj) of the last stay of the pinch at each portable
         # object: if it is then taken away unseen, the hand took it; its fingers closed on arrival
+        self.seen_away = [False] * len(trackers)  # the hand seen AWAY from it since that stay (in 2 samples in
+        # a row): it did not take it then, however long it was hidden after
+        self.away = [0] * len(trackers)  # samples in a row the hand is seen AWAY from each object
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
         self.at_object = [deque(maxlen=STEADY_FRAMES) for _ in trackers]  # (frame, T_obj_gripper) of the
@@ -381,6 +387,25 @@ class _Tracking:
         self.held[k] = T_gripper_obj
         self.at_object[k].clear()
         self.odometry.forget(self.T_ref_obj[k][:3, 3], self.trackers[k].radius + CARRIED_MARGIN)
+
+    def _pinch_seen(self, k: int, i: int, gap: float, T_grip: np.ndarray) -> None:
+        """The pinch seen in frame i ``gap`` from portable object k's surface: at it (REACH: a stay there,
+        maybe a grasp), or AWAY from it -- in two samples in a row, as one glimpse of a hand mostly hidden
+        can be far off."""
+        if gap < REACH:
+            staying = self.reached[k] is not None and i - self.reached[k][1] <= STAY_GAP
+            self.at_object[k].append((i, np.linalg.inv(self.trackers[k].T) @ T_grip))
+            self.reached[k] = (self.reached[k][0] if staying else i, i, self._grasp(k, i, T_grip))
+            self.seen_away[k], self.away[k] = False, 0
+        else:
+            self.away[k] = self.away[k] + 1 if gap > AWAY else 0
+            self.seen_away[k] |= self.away[k] >= 2
+
+    def _may_have_taken(self, k: int, i: int) -> bool:
+        """Whether portable object k, if seen gone in frame i, went with the hand: it is not held, and the
+        pinch was at it within TAKEN_WITHIN frames or the hand has not been seen away from it since."""
+        return self.held[k] is None and self.reached[k] is not None and (
+            i - self.reached[k][1] <= TAKEN_WITHIN or not self.seen_away[k])
 
     def _grasp(self, k: int, i: int, T_grip: np.ndarray) -> np.ndarray:
         """T_gripper_obj of a grasp of object k in frame i: the gripper as the pinch is, unless its rotation
@@ -452,7 +477,7 @@ class _Tracking:
         for k, tr in enumerate(self.trackers):
             model = tr.points_cam()
             gone, in_view = seen_through(model, depth, K)
-            if self.held[k] is None and self.reached[k] is not None and i - self.reached[k][1] <= TAKEN_WITHIN:
+            if self._may_have_taken(k, i):
                 if in_view.sum() >= 30 and gone.sum() > TAKEN_SHARE * in_view.sum():  # taken away, unseen
                     arrived, left, T_gripper_obj = self.reached[k]
                     self._take(k, T_gripper_obj)
@@ -463,11 +488,8 @@ class _Tracking:
             if self.part[k] is not None and T_grip is not None:  # the gripped part has moved with the hand
                 model = np.concatenate([model, geo.transform_points(T_grip, self.part[k])])
             models.append(cKDTree(model))  # each frame's model, queried by every object's distance
-            if T_grip is not None and tr.portable and self.held[k] is None and len(model) and (
-                    models[k].query(T_grip[:3, 3])[0] < REACH):
-                staying = self.reached[k] is not None and i - self.reached[k][1] <= STAY_GAP
-                self.at_object[k].append((i, np.linalg.inv(tr.T) @ T_grip))
-                self.reached[k] = (self.reached[k][0] if staying else i, i, self._grasp(k, i, T_grip))
+            if T_grip is not None and tr.portable and self.held[k] is None and len(model):
+                self._pinch_seen(k, i, models[k].query(T_grip[:3, 3])[0], T_grip)
         for k, tr in enumerate(self.trackers):
             fingers = hand
             for j, other in enumerate(models):  # what the fingers hold (or just put down) is not the hand
