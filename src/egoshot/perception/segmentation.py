@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from egoshot import geometry as geo
 
@@ -92,10 +93,8 @@ def _attach_hanging(clusters: list[np.ndarray], plane: Plane) -> list[np.ndarray
     """Clusters with each one that does not come down to the table (its lowest point over HANGING) joined
     to the standing one it is within ATTACHED of: a door's knob, seen apart from the door across its thin
     stem, is the cabinet's, not an object of its own that the hand could carry away."""
-    from scipy.spatial import cKDTree
-
     standing = [c for c in clusters if plane.height(c).min() <= HANGING]
-    out = [c.copy() for c in standing]
+    out = list(standing)
     trees = [cKDTree(c) for c in standing]
     for c in clusters:
         if plane.height(c).min() <= HANGING:
