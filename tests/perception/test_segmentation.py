@@ -233,6 +233,22 @@ def test_a_patterned_table_alone_holds_the_camera_a_plain_one_does_not():
     assert degenerate(odo._cloud(table))
 
 
+def test_a_relocalisation_slid_along_the_scene_is_refused_by_its_colours():
+    """A pose that slides the first frame's patterned table 10 cm along itself fits its shape as well
+    as the true one does; the colours it lands on are not the table's there, so it is refused."""
+    from egoshot.perception.tracking import SceneOdometry
+
+    rng = np.random.default_rng(0)
+    table = _table(rng)
+    a, b = (table - C0) @ E1, (table - C0) @ E2
+    grey = 0.6 + 0.15 * np.sin(2 * np.pi * a / 0.09 + 1.0) * np.cos(2 * np.pi * b / 0.07)
+    colours = grey[:, None].repeat(3, axis=1)
+    odo = SceneOdometry(table, colours)
+    view = odo._cloud(table, colours)
+    assert odo._colours_agree(np.eye(4), view)
+    assert not odo._colours_agree(geo.make_T(np.eye(3), 0.10 * E1), view)
+
+
 def test_forget_drops_points_in_the_first_frames_coordinates_from_the_keyframe_too():
     from egoshot.perception.tracking import SceneOdometry
 

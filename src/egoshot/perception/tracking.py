@@ -19,6 +19,7 @@ MAX_STEP = (0.02, np.radians(5))  # ICP may correct a prediction by at most this
 RELEASE_STEP = (0.10, np.radians(30))  # ...and a just-released object's, carried on the hand's noisy pose
 RELOCALISE_VOXEL = 0.02  # m: point spacing for relocalising a lost camera by features
 RELOCALISE_EVERY = 3  # frames: a lost camera is relocalised on every 3rd (it costs ~10 frames' tracking)
+RELOCALISED_COLOUR = 0.03  # a relocalised scene's median grey difference (of 1) from the points it lands on
 CAMERA_STEP = (0.03, np.radians(10))  # a camera held or worn by a person moves at most this much per frame
 CAMERA_REACH = 10  # ...and, however long it was lost, no farther than in this many frames (30 cm, 100 deg)
 COLOR_WEIGHT = 0.999  # coloured ICP: the geometric term's share; the rest, photometric, only holds what shape
@@ -285,7 +286,22 @@ class SceneOdometry:
                 [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
                 reg.RANSACConvergenceCriteria(20000, 0.999))
         T, fitness = self._register(self._anchor, target, result.transformation, coarse=True)
-        return T if fitness >= self.min_fitness and self._plausible(T @ np.linalg.inv(self.T_key_ref)) else None
+        if fitness < self.min_fitness or not self._plausible(T @ np.linalg.inv(self.T_key_ref)):
+            return None
+        return T if self._colours_agree(T, target) else None
+
+    def _colours_agree(self, T: np.ndarray, target) -> bool:
+        """Whether the first frame's scene, placed by T_cam_ref, has the colours of the points it lands on
+        (median grey difference within RELOCALISED_COLOUR): a relocalisation can slide the scene along
+        its own surfaces -- the table, a cabinet's faces -- and fit them well (16 cm off in a synthetic
+        pull-drawer, grey 0.042 off; the right ones 0.005-0.017).  Without colours, no test."""
+        if not (self._anchor.has_colors() and target.has_colors()):
+            return True
+        placed = geo.transform_points(T, np.asarray(self._anchor.points))
+        gap, j = cKDTree(np.asarray(target.points)).query(placed, distance_upper_bound=0.015)
+        on = np.isfinite(gap)
+        grey = np.asarray(self._anchor.colors)[on].mean(axis=1) - np.asarray(target.colors)[j[on]].mean(axis=1)
+        return bool(on.any()) and float(np.median(np.abs(grey))) <= RELOCALISED_COLOUR
 
     def _plausible(self, T: np.ndarray) -> bool:
         """A fit (camera from the keyframe's) that moves the camera farther than a person can in the
