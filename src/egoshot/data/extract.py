@@ -374,9 +374,8 @@ class _Tracking:
         self.reached: list[tuple[int, int, np.ndarray] | None] = [None] * len(trackers)
         # (first frame, last frame, T_gripper_obj) of the last stay of the pinch at each portable
         # object: if it is then taken away unseen, the hand took it; its fingers closed on arrival
-        self.seen_away = [False] * len(trackers)  # the hand seen AWAY from it since that stay (in 2 samples in
-        # a row): it did not take it then, however long it was hidden after
-        self.away = [0] * len(trackers)  # samples in a row the hand is seen AWAY from each object
+        self.away = [0] * len(trackers)  # samples in a row the hand is seen AWAY from each since that stay,
+        # kept at 2 once it is: then it did not take it, however long it was hidden after
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
         self.at_object = [deque(maxlen=STEADY_FRAMES) for _ in trackers]  # (frame, T_obj_gripper) of the
@@ -396,16 +395,15 @@ class _Tracking:
             staying = self.reached[k] is not None and i - self.reached[k][1] <= STAY_GAP
             self.at_object[k].append((i, np.linalg.inv(self.trackers[k].T) @ T_grip))
             self.reached[k] = (self.reached[k][0] if staying else i, i, self._grasp(k, i, T_grip))
-            self.seen_away[k], self.away[k] = False, 0
-        else:
+            self.away[k] = 0
+        elif self.away[k] < 2:
             self.away[k] = self.away[k] + 1 if gap > AWAY else 0
-            self.seen_away[k] |= self.away[k] >= 2
 
     def _may_have_taken(self, k: int, i: int) -> bool:
         """Whether portable object k, if seen gone in frame i, went with the hand: it is not held, and the
         pinch was at it within TAKEN_WITHIN frames or the hand has not been seen away from it since."""
         return self.held[k] is None and self.reached[k] is not None and (
-            i - self.reached[k][1] <= TAKEN_WITHIN or not self.seen_away[k])
+            i - self.reached[k][1] <= TAKEN_WITHIN or self.away[k] < 2)
 
     def _grasp(self, k: int, i: int, T_grip: np.ndarray) -> np.ndarray:
         """T_gripper_obj of a grasp of object k in frame i: the gripper as the pinch is, unless its rotation

@@ -93,12 +93,10 @@ def _attach_hanging(clusters: list[np.ndarray], plane: Plane) -> list[np.ndarray
     """Clusters with each one that does not come down to the table (its lowest point over HANGING) joined
     to the standing one it is within ATTACHED of: a door's knob, seen apart from the door across its thin
     stem, is the cabinet's, not an object of its own that the hand could carry away."""
-    standing = [c for c in clusters if plane.height(c).min() <= HANGING]
-    out = list(standing)
-    trees = [cKDTree(c) for c in standing]
-    for c in clusters:
-        if plane.height(c).min() <= HANGING:
-            continue
+    hanging = [plane.height(c).min() > HANGING for c in clusters]
+    out = [c for c, h in zip(clusters, hanging) if not h]
+    trees = [cKDTree(c) for c in out]
+    for c in (c for c, h in zip(clusters, hanging) if h):
         gaps = [tree.query(c)[0].min() for tree in trees]
         if gaps and min(gaps) <= ATTACHED:
             j = int(np.argmin(gaps))

@@ -10,6 +10,7 @@ from egoshot.perception.segmentation import Plane, to_cloud
 
 ICP_POINTS = 800
 ICP_DISTANCES = (0.02, 0.008)  # m: correspondence distances of the two ICP stages
+SCENE_ICP_DISTANCES = (0.04, 0.015)  # m: ...of the scene odometry's (its fine one also tells a point matched)
 LOST_FITNESS = 0.25  # scene odometry: below this share of matched keyframe points the fit is not trusted
 MIN_CONSTRAINT = 10.0  # scene odometry: a view whose weakest shift fewer normals resist is degenerate
 PATTERN, PATTERN_NEIGHBOURS = 0.01, 10  # ...unless the colours about each point vary this much (std, of 1;
@@ -204,7 +205,7 @@ class SceneOdometry:
         reg = o3d.pipelines.registration
         crit = reg.ICPConvergenceCriteria(max_iteration=30)
         colored = key.has_colors() and target.has_colors()
-        for dist in (0.04, 0.015) if coarse or not colored else (0.015,):
+        for dist in SCENE_ICP_DISTANCES if coarse or not colored else SCENE_ICP_DISTANCES[-1:]:
             if colored:
                 est = reg.TransformationEstimationForColoredICP(COLOR_WEIGHT, reg.TukeyLoss(k=dist / 2))
                 try:
@@ -298,7 +299,7 @@ class SceneOdometry:
         if not (self._anchor.has_colors() and target.has_colors()):
             return True
         placed = geo.transform_points(T, np.asarray(self._anchor.points))
-        gap, j = cKDTree(np.asarray(target.points)).query(placed, distance_upper_bound=0.015)
+        gap, j = cKDTree(np.asarray(target.points)).query(placed, distance_upper_bound=SCENE_ICP_DISTANCES[-1])
         on = np.isfinite(gap)
         grey = np.asarray(self._anchor.colors)[on].mean(axis=1) - np.asarray(target.colors)[j[on]].mean(axis=1)
         return bool(on.any()) and float(np.median(np.abs(grey))) <= RELOCALISED_COLOUR
