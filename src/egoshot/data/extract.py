@@ -87,7 +87,12 @@ BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9),
 @dataclass
 class ExtractConfig:
     hands: str = "mediapipe"  # or "simulated" (synthetic recordings only)
-    smoothing_window: int = 9  # samples of the centred Savitzky-Golay filter (0.3 s at 30 fps)
+    # Frames of the centred Savitzky-Golay filters: over 0.3 s (at 30 fps) for the signals that time events
+    # and segments, over 0.8 s for the demo's trajectory.  The lift's error is about 1 cm a frame, and 9
+    # frames leave half of it; 25 took the benchmark's median position error 1.37 -> 1.28 cm and rotation
+    # error 12.8 -> 10.3 deg (21-35 frames alike; 45 bend the hand's own motion).
+    smoothing_window: int = 9
+    trajectory_window: int = 25
     depth_stride: int = 2  # use every 2nd depth pixel in rows and columns for the scene cloud
     hold_distance: float = 0.008  # m: the hand this close to an object => it moves with the hand
     events: EventConfig = field(default_factory=EventConfig)
@@ -563,12 +568,14 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     T_cam_obj = T_cam_objs[main]
     T_obj_grip_raw = np.linalg.inv(T_cam_obj[frames]) @ grip_cam
     breaks = [e["frame"] for e in events]
-    T_obj_grip = smooth_poses(T_obj_grip_raw, frames, config.smoothing_window, breaks)
-    width = smooth_series(width[:, None], frames, config.smoothing_window, breaks)[:, 0]
+    T_sig = smooth_poses(T_obj_grip_raw, frames, config.smoothing_window, breaks)
+    w_sig = smooth_series(width[:, None], frames, config.smoothing_window, breaks)[:, 0]
+    T_obj_grip = smooth_poses(T_obj_grip_raw, frames, config.trajectory_window, breaks)
+    width = smooth_series(width[:, None], frames, config.trajectory_window, breaks)[:, 0]
     closed = closed_status(frames, events)
     actions = directional_actions(T_obj_grip, frames, rec.fps, closed)
-    tip_distance = _tip_distance(T_obj_grip, width, trackers, order, T_cam_objs, frames)
-    signals = interaction_signals(T_obj_grip, frames, rec.fps, tip_distance, config.segments)
+    tip_distance = _tip_distance(T_sig, w_sig, trackers, order, T_cam_objs, frames)
+    signals = interaction_signals(T_sig, frames, rec.fps, tip_distance, config.segments)
     cps = frames[change_points(signals, config.segments)]
     segments = interaction_segments(events, cps, int(frames[0]), config.segments.goal_margin)
 
