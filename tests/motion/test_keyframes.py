@@ -195,6 +195,19 @@ def test_a_noisy_contact_is_dated_back_to_the_pinchs_arrival():
     assert gripper_events(d, np.arange(m), width=width, pinch=pinch)[0]["frame"] == 21
 
 
+def test_a_close_goes_back_over_touching_samples_even_where_the_pinch_slid_on():
+    """A drawer pulled as soon as it is gripped carries the pinch along in its cabinet's frame: the
+    samples that saw the fingertips within 1 cm of it were touching already, wherever the pinch was."""
+    frames = np.r_[0:10, 14:40]  # the hand hidden over frames 10-13 as the fingers arrive
+    d = np.full((1, len(frames)), 0.1)
+    d[0, 10:] = [0.008] + [0.002] * (len(frames) - 11)  # seen touching at frame 14, then under 5 mm
+    pinch = np.zeros((1, len(frames), 3))
+    pinch[0, :, 0] = 0.01 * frames  # pulling all along
+    assert gripper_events(d, frames, pinch=pinch)[0]["frame"] == 12  # the middle of the hidden frames
+    d[0, 10] = 0.015  # in the band but not touching: the sliding pinch says nothing about before
+    assert gripper_events(d, frames, pinch=pinch)[0]["frame"] == 15
+
+
 def test_a_pinch_seldom_under_5_mm_twice_in_a_row_closes():
     """The gap dips under 5 mm and stays in the 25 mm band (hidden samples neither confirm nor
     break): the gripper closes at the dip; a dip that leaves the band at once does not close."""

@@ -42,6 +42,8 @@ class EventConfig:
     # measured width varies by +-15 mm sample to sample; a hand letting go opens by 30 mm or more)
     grasp_frames: int = 7  # samples from the close's confirmation whose median width is the grasp's
     arrived: float = 0.01  # m: a pinch this close to where the gripper closed had got there
+    touching: float = 0.01  # m: fingertips seen this close were touching, wherever the pinch went next (a
+    # drawer pulled at once carries it along in its cabinet's frame)
     min_hold_frames: int = 5  # a shorter hold is the hand brushing past, not a grasp
 
 
@@ -75,7 +77,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     closing on an object are often hidden (behind it, or behind the hand): given the ``pinch`` point in
     each object's frame (K, M, 3), a close is dated back over the samples before it where the pinch was
     already within ``arrived`` of where it closed and the fingertips unseen or within the hysteresis
-    band (``open_above``: a contact's gap reads that noisy): the hand had got there.  A hold shorter
+    band (``open_above``: a contact's gap reads that noisy), or the fingertips seen within ``touching``
+    of it: the hand had got there.  A hold shorter
     than ``min_hold_frames`` samples was the hand brushing past: no events (also where the take ends
     within it).  After letting go, the hand grasps again only once it has been seen over ``open_above``
     from every object (the opening fingers stay near what they put down, and what it stands on).  A
@@ -117,7 +120,9 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
                     while pinch is not None and run_start > let_go:
                         before = distances[k, run_start - 1]
                         apart = np.isfinite(before) and before >= config.open_above  # seen off it
-                        if apart or np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i]) >= config.arrived:
+                        touching = np.isfinite(before) and before <= config.touching
+                        if apart or (not touching and np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i])
+                                     >= config.arrived):
                             break
                         run_start -= 1
                     holding, held_from = k, run_start
