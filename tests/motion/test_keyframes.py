@@ -208,6 +208,23 @@ def test_a_close_goes_back_over_touching_samples_even_where_the_pinch_slid_on():
     assert gripper_events(d, frames, pinch=pinch)[0]["frame"] == 15
 
 
+def test_a_portable_object_is_closed_on_only_once_the_fingers_close():
+    """An open hand around a part reads as touching it; the pick-up is where the pinch has narrowed by
+    2 cm from the hand's aperture, and the close is not dated back over the open hand.  A fixed object
+    (a door's handle, pushed or pulled) needs no closing."""
+    m = 60
+    d = np.full((1, m), 0.1)
+    d[0, 10:] = 0.0  # around the part from sample 10
+    width = np.full(m, 0.09)
+    width[25:] = np.linspace(0.09, 0.06, 5).tolist() + [0.06] * (m - 30)  # closing on it from sample 25
+    pinch = np.zeros((1, m, 3))
+    closes = [e["frame"] for e in gripper_events(d, np.arange(m), width=width, pinch=pinch, portable=[True])
+              if e["event"] == "close"]
+    assert closes == [28]  # 90, 82.5, 75, 67.5 mm: 2 cm narrower at sample 28
+    fixed = gripper_events(d, np.arange(m), width=width, pinch=pinch, portable=[False])
+    assert fixed[0]["frame"] == 10
+
+
 def test_a_pinch_seldom_under_5_mm_twice_in_a_row_closes():
     """The gap dips under 5 mm and stays in the 25 mm band (hidden samples neither confirm nor
     break): the gripper closes at the dip; a dip that leaves the band at once does not close."""
@@ -222,6 +239,7 @@ def test_a_carried_object_is_let_go_where_the_fingers_open_not_by_its_noisy_gap(
     """A carried object's model moves with the hand's noisy pose: its gap reads 3-4 cm while held.
     Portable, it is let go where the fingers open; fixed, that gap is the hand leaving it."""
     d, width = _held(), np.full(60, 0.05)
+    width[:8] = 0.09  # the fingers close on it
     d[0, 20:30] = 0.035
     width[40:] = 0.08
     events = gripper_events(d, np.arange(60), width=width, portable=[True])

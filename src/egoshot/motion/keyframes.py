@@ -45,6 +45,9 @@ class EventConfig:
     touching: float = 0.01  # m: fingertips seen this close were touching, wherever the pinch went next (a
     # drawer pulled at once carries it along in its cabinet's frame)
     min_hold_frames: int = 5  # a shorter hold is the hand brushing past, not a grasp
+    closing: float = 0.02  # m: a close on a portable object waits for the pinch to be this much narrower
+    aperture_samples: int = 30  # than its widest over these samples before: fingers pick a thing up by
+    # closing on it from a wider aperture (an open hand around pull-drawer's part read 0 mm from it)
 
 
 @dataclass
@@ -78,7 +81,10 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     each object's frame (K, M, 3), a close is dated back over the samples before it where the pinch was
     already within ``arrived`` of where it closed and the fingertips unseen or within the hysteresis
     band (``open_above``: a contact's gap reads that noisy), or the fingertips seen within ``touching``
-    of it: the hand had got there.  A hold shorter
+    of it: the hand had got there.  A portable object is picked up by closing the fingers on it: its close
+    waits for the pinch ``width`` to be ``closing`` narrower than its widest over the ``aperture_samples``
+    before, and is not dated back over samples where it was not (an open hand around an object reads
+    as touching it).  A hold shorter
     than ``min_hold_frames`` samples was the hand brushing past: no events (also where the take ends
     within it).  After letting go, the hand grasps again only once it has been seen over ``open_above``
     from every object (the opening fingers stay near what they put down, and what it stands on).  A
@@ -87,6 +93,12 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
     in the middle of the frames after.
     """
     events, holding, run_start, run_len, held_from, let_go, gripped = [], None, 0, 0, 0, 0, 0
+
+    def closing(k: int, j: int) -> bool:  # the fingers have closed from their aperture, where it matters
+        if width is None or portable is None or not portable[k]:
+            return True
+        return bool(width[j] <= width[max(let_go, j - config.aperture_samples):j + 1].max() - config.closing)
+
     k, w_grasp = 0, 0.0  # the object being closed on, or held; its grasp width
     armed = True  # after letting go, the next grasp comes only once the hand has left
     for i in range(distances.shape[1]):
@@ -98,7 +110,7 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
             switch = distances[k, i] < config.open_above
         elif holding is None:
             k = int(np.argmin(distances[:, i]))
-            switch = armed and distances[k, i] < config.close_below
+            switch = armed and distances[k, i] < config.close_below and closing(k, i)
         else:
             k = holding
             widening = 0.0
@@ -121,8 +133,8 @@ def gripper_events(distances: np.ndarray, frames: np.ndarray, config: EventConfi
                         before = distances[k, run_start - 1]
                         apart = np.isfinite(before) and before >= config.open_above  # seen off it
                         touching = np.isfinite(before) and before <= config.touching
-                        if apart or (not touching and np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i])
-                                     >= config.arrived):
+                        slid = np.linalg.norm(pinch[k, run_start - 1] - pinch[k, i]) >= config.arrived
+                        if apart or not closing(k, run_start - 1) or (slid and not touching):
                             break
                         run_start -= 1
                     holding, held_from = k, run_start
