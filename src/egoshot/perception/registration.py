@@ -2,7 +2,9 @@
 
 Objects stand on the table, so the search is over the turn about the table normal (every 15 deg,
 each refined by point-to-point ICP) rather than all rotations; the turn that explains the most of
-both clouds wins.  An object that looks alike under several turns (a cylinder, a sphere) is
+both clouds wins.  The search runs on clouds thinned to COARSE_VOXEL, and only the turns that fit
+about as well as its best are refined at full resolution: an executor's episode starts with this
+search, and at full resolution it took 9 s of pull-drawer's 10-25 s trials.  An object that looks alike under several turns (a cylinder, a sphere) is
 ambiguous: among the turns that fit about as well as the best, the one whose ``facing`` direction
 points most toward ``toward`` (e.g. the robot) is taken, as the person faced it in the demo.  An
 object narrower than SMALL (a grape) shows no usable turn at all, and ICP slides on its partial
@@ -20,9 +22,11 @@ from egoshot import geometry as geo
 from egoshot.perception.segmentation import to_cloud
 
 YAW_STEPS = 24
-ICP_DISTANCES = (0.03, 0.012)  # m: coarse, then fine correspondence distance
+COARSE_VOXEL, FINE_VOXEL = 0.01, 0.004  # m: the clouds' thinning in the turn search, and when refining
+ICP_DISTANCES = (0.03, 0.012)  # m: correspondence distance in the search, then when refining
 INLIER = 0.01  # m: a point this close to the other cloud is explained by it
 TIE = 0.05  # score difference within which two turns are a tie
+REFINED = 6  # turns at most refined at full resolution, of those within 2 TIE of the search's best
 SMALL = 0.06  # m: a model narrower than this shows no usable turn (a grape seen from one side)
 
 
@@ -46,27 +50,38 @@ def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    src = to_cloud(model).voxel_down_sample(0.004)
-    dst = to_cloud(observed).voxel_down_sample(0.004)
-    model_pts, obs_pts = np.asarray(src.points), np.asarray(dst.points)
-    tree_obs = cKDTree(obs_pts)
+    crit = reg.ICPConvergenceCriteria(max_iteration=30)
+
+    def thinned(voxel):
+        src, dst = to_cloud(model).voxel_down_sample(voxel), to_cloud(observed).voxel_down_sample(voxel)
+        return src, dst, np.asarray(src.points), np.asarray(dst.points), cKDTree(np.asarray(dst.points))
+
+    def fitted(T, clouds, dist):
+        src, dst, model_pts, obs_pts, tree_obs = clouds
+        T = _upright(np.array(reg.registration_icp(src, dst, dist, T, reg.TransformationEstimationPointToPoint(),
+                                                   crit).transformation))
+        moved = geo.transform_points(T, model_pts)
+        return _score(moved, obs_pts, tree_obs, cKDTree(moved)), T
+
+    coarse, fine = thinned(COARSE_VOXEL), thinned(FINE_VOXEL)
+    model_pts, obs_pts = fine[2], fine[3]
     obs_centre = obs_pts.mean(axis=0)
     table_z = np.percentile(obs_pts[:, 2], 1) - np.percentile(model_pts[:, 2], 1)
-    crit = reg.ICPConvergenceCriteria(max_iteration=30)
     candidates = []
     for yaw in np.arange(YAW_STEPS) * 2 * np.pi / YAW_STEPS:
         R = geo.axis_angle_to_matrix([0.0, 0.0, yaw])
         p = obs_centre - R @ model_pts.mean(axis=0)
-        T = geo.make_T(R, [p[0], p[1], table_z])
-        for dist in ICP_DISTANCES:
-            T = reg.registration_icp(src, dst, dist, T, reg.TransformationEstimationPointToPoint(), crit).transformation
-        T = _upright(np.array(T))
-        moved = geo.transform_points(T, model_pts)
-        candidates.append((_score(moved, obs_pts, tree_obs, cKDTree(moved)), T))
+        candidates.append(fitted(geo.make_T(R, [p[0], p[1], table_z]), coarse, ICP_DISTANCES[0]))
     small = np.ptp(model_pts[:, :2], axis=0).max() < SMALL  # no turn to see (set to face ``toward`` below)
     if within is not None and facing is not None and toward is not None and not small:
         kept = [(s, T) for s, T in candidates if _facing_angle(T, facing, toward) <= within]
         candidates = kept or candidates
+    best = max(s for s, _ in candidates)
+    promising = sorted((c for c in candidates if c[0] >= best - 2 * TIE), key=lambda c: -c[0])
+    refine = promising[:REFINED]
+    if facing is not None and toward is not None:  # and the one a tie would be decided for (a cylinder's)
+        refine.append(min(promising, key=lambda c: _facing_angle(c[1], facing, toward)))
+    candidates = [fitted(T, fine, ICP_DISTANCES[1]) for _, T in refine]
     best = max(s for s, _ in candidates)
     ties = [(s, T) for s, T in candidates if s >= best - TIE]
     score, T = max(ties, key=lambda c: c[0])
