@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -22,14 +23,14 @@ from pathlib import Path
 TASKS = ("pull-drawer", "open-box", "pour-seasoning")
 
 
-def one(task: str, preset: str, seed: int, trials: int, out: str, ablations: bool) -> dict:
+def one(task: str, preset: str, seed: int, trials: int, out: str, ablations: bool, jobs: int) -> dict:
     import torch
 
     from egoshot.evaluation.run import RunConfig, run
 
     torch.set_num_threads(1)
-    s = run(RunConfig(task=task, preset=preset, seed=seed, trials=trials, ablations=ablations), Path(out) / task,
-            progress=False)
+    s = run(RunConfig(task=task, preset=preset, seed=seed, trials=trials, ablations=ablations, jobs=jobs),
+            Path(out) / task, progress=False)
     pick = lambda r: {"final_success_rate": r["final_success_rate"], "average_length": r["average_length"]}  # noqa
     return {"task": task, "egoshot": pick(s), "baselines": {n: pick(r) for n, r in s["baselines"].items()},
             "ablations": {n: pick(r) for n, r in s["ablations"].items()},
@@ -79,8 +80,10 @@ def main() -> None:
         out = args.out or tmp
         n = len(args.tasks)
         with ProcessPoolExecutor(args.jobs) as pool:
+            # Each run evaluates its systems on the cores the runs at once leave it.
+            eval_jobs = max(1, (os.cpu_count() or 1) // args.jobs)
             rows = list(pool.map(one, args.tasks, [args.preset] * n, [args.seed] * n, [args.trials] * n, [out] * n,
-                                 [args.ablations] * n))
+                                 [args.ablations] * n, [eval_jobs] * n))
         lat = latency(Path(out) / args.tasks[0] / "bundle")
     beats = {r["task"]: all(r["egoshot"]["final_success_rate"] > b["final_success_rate"]
                             for b in r["baselines"].values()) for r in rows}

@@ -17,6 +17,7 @@ resumes where it stopped; the training inside a stage resumes from its checkpoin
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from dataclasses import dataclass
@@ -40,6 +41,7 @@ class RunConfig:
     trials: int = TRIALS
     fine_steps: int = 20_000
     ablations: bool = True
+    jobs: int = 2  # systems evaluated at once, each in a process of its own (one per core)
 
 
 def _stage(name: str, progress: bool) -> None:
@@ -57,8 +59,7 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     from egoshot.ensemble.build import build_ensemble, load_ensemble
     from egoshot.ensemble.morphology import MorphologyConfig
     from egoshot.policies.bundle import Bundle, train_bundle
-    from egoshot.policies.keypose import KeyposePolicy
-    from egoshot.refine.fine import FineConfig, FineController, ProportionalFine, train_fine
+    from egoshot.refine.fine import FineConfig, train_fine
     from egoshot.sim import make
     from egoshot.sim.egocentric import SynthConfig, synthesize
 
@@ -111,51 +112,48 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
         ensemble = timed("ensemble", lambda: build_ensemble(
             bundle, bundle_path, progress=progress, preset=config.preset, demos_per_kind=2 if smoke else 20,
             morphology=MorphologyConfig(steps=20) if smoke else MorphologyConfig()))
-    env = make(config.task, robot="panda")
     fine_path = bundle_path / "fine"
-    if (fine_path / "fine.json").is_file():
-        fine = FineController.load(fine_path)
-    else:
+    if not (fine_path / "fine.json").is_file():
         _stage("training the SAC fine controller", progress)
         torch.set_num_threads(1)  # SAC's small networks: one thread is faster here
         coarse = CoarseExecutor(bundle, seed=config.seed, policy=ensemble)
+        env = make(config.task, robot="panda")
         fine = timed("fine", lambda: train_fine(env, coarse, FineConfig(steps=config.fine_steps, seed=config.seed),
                                                 progress=progress))
+        env.close()
         fine.save(fine_path, overwrite=True)
-    bc = trained(out / "baselines" / "bc", policy_kind="bc")
+    trained(out / "baselines" / "bc", policy_kind="bc")
 
-    systems = {  # name -> (group, executor factory)
-        "egoshot": ("system", lambda: CoarseExecutor(bundle, seed=config.seed, policy=ensemble, fine=fine)),
-        "single egocentric DP": ("baseline", lambda: CoarseExecutor(bundle, seed=config.seed)),
-        "behaviour cloning": ("baseline", lambda: CoarseExecutor(bc, seed=config.seed)),
-        "classical control": ("baseline", lambda: CoarseExecutor(bundle, policy=KeyposePolicy(bundle))),
-        "fine: none": ("fine", lambda: CoarseExecutor(bundle, seed=config.seed, policy=ensemble)),
-        "fine: classical": ("fine", lambda: CoarseExecutor(bundle, seed=config.seed, policy=ensemble,
-                                                           fine=ProportionalFine())),
-    }
     if config.ablations:
-        state_only = trained(out / "baselines" / "state-only", encoder="none")
-        wide = FineController(fine.model, fine.config, radius=UNCONSTRAINED)
-        systems.update({
-            "w/o point cloud": ("ablation", lambda: CoarseExecutor(state_only, seed=config.seed, fine=fine)),
-            "w/o bagging": ("ablation", lambda: CoarseExecutor(bundle, seed=config.seed, fine=fine)),
-            "w/o keyframes": ("ablation", lambda: CoarseExecutor(bundle, seed=config.seed, policy=ensemble,
-                                                                 fine=fine, keyframes=False)),
-            "w/o action-space constraint": ("ablation", lambda: CoarseExecutor(bundle, seed=config.seed,
-                                                                               policy=ensemble, fine=wide)),
-        })
+        trained(out / "baselines" / "state-only", encoder="none")
+    systems = _systems(out, config)
+    todo = [n for n in systems if not (out / "results" / f"{_slug(n)}.json").is_file()]
     results = {}
-    for name, (group, factory) in systems.items():
-        path = out / "results" / f"{_slug(name)}.json"
-        if path.is_file():
-            results[name] = json.loads(path.read_text())
-            continue
-        _stage(f"evaluating {name} ({config.trials} trials)", progress)
-        results[name] = timed(f"eval {name}", _evaluate, env, factory(), name, group, config, progress)
-        path.parent.mkdir(exist_ok=True)
-        with atomic_path(path) as tmp:
-            tmp.write_text(json.dumps(results[name]))
+    if todo:
+        _stage(f"evaluating {', '.join(todo)} ({config.trials} trials each, {min(config.jobs, len(todo))} at "
+               "a time)", progress)
+        t = time.perf_counter()
+        if config.jobs > 1 and len(todo) > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            from tqdm import tqdm
+
+            # Fresh processes (spawn): a forked one would inherit the renderer's GL context and torch's threads.
+            with ProcessPoolExecutor(min(config.jobs, len(todo)), multiprocessing.get_context("spawn")) as pool:
+                jobs = [pool.submit(_evaluate_system, str(out), config, name, False) for name in todo]
+                for job in tqdm(as_completed(jobs), total=len(jobs), desc="systems evaluated", unit="system",
+                                disable=None if progress else True):
+                    job.result()
+        else:
+            for name in todo:
+                _evaluate_system(str(out), config, name, progress)
+        times["eval"] = round(time.perf_counter() - t, 1)
+    for name in systems:
+        results[name] = json.loads((out / "results" / f"{_slug(name)}.json").read_text())
+        times[f"eval {name}"] = round(results[name]["aggregated"]["eval_s"], 1)
     _stage("writing the report", progress)
+    env = make(config.task, robot="panda")
     video = _rollout_video(env, systems["egoshot"][1](), config, out / "rollout.mp4")
     env.close()
     summary = {**results["egoshot"],
@@ -173,12 +171,62 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-")
 
 
-def _evaluate(env, executor, name: str, group: str, config: RunConfig, progress: bool) -> dict:
-    from egoshot.evaluation import evaluate
+@functools.lru_cache(maxsize=1)  # a worker evaluating several systems loads them once
+def _systems(out: Path, config: RunConfig) -> dict:
+    """name -> (group, executor factory): the full system, the baselines, the fine controllers
+    compared and the ablations, from what the stages saved in ``out``."""
+    from egoshot.control.executor import CoarseExecutor
+    from egoshot.ensemble.build import load_ensemble
+    from egoshot.policies.bundle import Bundle
+    from egoshot.policies.keypose import KeyposePolicy
+    from egoshot.refine.fine import FineController, ProportionalFine
 
-    summary = evaluate(env, executor, config.trials, EVAL_SEED + 1000 * config.seed, progress=progress,
+    bundle_path = out / "bundle"
+    bundle = Bundle.load(bundle_path)
+    ensemble, fine = load_ensemble(bundle, bundle_path), FineController.load(bundle_path / "fine")
+    bc = Bundle.load(out / "baselines" / "bc")
+    seed = config.seed
+    systems = {
+        "egoshot": ("system", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble, fine=fine)),
+        "single egocentric DP": ("baseline", lambda: CoarseExecutor(bundle, seed=seed)),
+        "behaviour cloning": ("baseline", lambda: CoarseExecutor(bc, seed=seed)),
+        "classical control": ("baseline", lambda: CoarseExecutor(bundle, policy=KeyposePolicy(bundle))),
+        "fine: none": ("fine", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble)),
+        "fine: classical": ("fine", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble,
+                                                           fine=ProportionalFine())),
+    }
+    if config.ablations:
+        state_only = Bundle.load(out / "baselines" / "state-only")
+        wide = FineController(fine.model, fine.config, radius=UNCONSTRAINED)
+        systems.update({
+            "w/o point cloud": ("ablation", lambda: CoarseExecutor(state_only, seed=seed, fine=fine)),
+            "w/o bagging": ("ablation", lambda: CoarseExecutor(bundle, seed=seed, fine=fine)),
+            "w/o keyframes": ("ablation", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble, fine=fine,
+                                                                 keyframes=False)),
+            "w/o action-space constraint": ("ablation", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble,
+                                                                               fine=wide)),
+        })
+    return systems
+
+
+def _evaluate_system(out: str, config: RunConfig, name: str, progress: bool) -> None:
+    """Evaluate one system over the protocol's trials into ``results/<name>.json``; in a worker
+    process of its own, or in the run's."""
+    import torch
+
+    from egoshot.evaluation import evaluate
+    from egoshot.sim import make
+
+    torch.set_num_threads(1)  # one trial's small batches: one thread each, a process per core
+    group, factory = _systems(Path(out), config)[name]
+    env = make(config.task, robot="panda")
+    summary = evaluate(env, factory(), config.trials, EVAL_SEED + 1000 * config.seed, progress=progress,
                        variants=list(env.task.variants))
-    return {**summary, "policy": name, "group": group}
+    env.close()
+    path = Path(out) / "results" / f"{_slug(name)}.json"
+    path.parent.mkdir(exist_ok=True)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps({**summary, "policy": name, "group": group}))
 
 
 def _rollout_video(env, executor, config: RunConfig, path: Path) -> Path:

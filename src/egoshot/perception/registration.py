@@ -3,12 +3,13 @@
 Objects stand on the table, so the search is over the turn about the table normal (every 15 deg,
 each refined by point-to-point ICP) rather than all rotations; the turn that explains the most of
 both clouds wins.  The search runs on clouds thinned to COARSE_VOXEL, and only the turns that fit
-about as well as its best are refined at full resolution: an executor's episode starts with this
-search, and at full resolution it took 9 s of pull-drawer's 10-25 s trials.  An object that looks alike under several turns (a cylinder, a sphere) is
-ambiguous: among the turns that fit about as well as the best, the one whose ``facing`` direction
-points most toward ``toward`` (e.g. the robot) is taken, as the person faced it in the demo.  An
-object narrower than SMALL (a grape) shows no usable turn at all, and ICP slides on its partial
-views: it is turned to face ``toward`` and its box is centred on the observed one.
+about as well as its best are refined at full resolution (an executor's episode starts with this
+search: at full resolution throughout it took 18 of a pull-drawer trial's 25 s).  An object that
+looks alike under several turns (a cylinder, a sphere) is ambiguous: among the turns that fit about
+as well as the best, the one whose ``facing`` direction points most toward ``toward`` (e.g. the
+robot) is taken, as the person faced it in the demo.  An object narrower than SMALL (a grape) shows
+no usable turn at all, and ICP slides on its partial views: it is turned to face ``toward`` and its
+box is centred on the observed one.
 """
 
 from __future__ import annotations
