@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from egoshot import geometry as geo
-from egoshot.data.proliferate import (STATE_DIM, ProliferationConfig, demo_phases, make_episode, own_clouds,
-                                      phase_references, poses_in_main, proliferate, recovery_episode)
+from egoshot.data.proliferate import (STATE_DIM, ProliferationConfig, demo_phases, jaw_mean_rotation, make_episode,
+                                      own_clouds, phase_references, poses_in_main, proliferate, recovery_episode)
 from egoshot.errors import UserError
 
 @pytest.fixture(scope="module")
@@ -285,3 +285,31 @@ def test_recovery_episodes_return_to_the_path_from_off_it(demo):
     assert knocks >= 5
     many = proliferate(demo, replace(config, episodes=4, recoveries=2))
     assert 4 < len(many) <= 12 and all(np.isfinite(e.action).all() for e in many)
+
+
+def test_a_keyposes_rotation_is_the_jaws_mean_over_the_frames_around_it():
+    """Pinched fingertips give a closing axis that turns by tens of degrees frame to frame, and thumb and
+    index may swap (the same jaws, half a turn about z): the mean, those counted either way and the
+    strays dropped, is within a few degrees of the true grasp, where one frame is 60 deg off, and in the
+    sign nearer the path's."""
+    rng = np.random.default_rng(0)
+    R_true = geo.axis_angle_to_matrix([np.pi, 0.0, 0.0]) @ geo.axis_angle_to_matrix([0.0, 0.0, 0.7])  # top-down
+    about_z = lambda a: geo.axis_angle_to_matrix([0.0, 0.0, a])  # noqa: E731
+    R = np.stack([R_true @ about_z(rng.normal(0, np.radians(20)) + (np.pi if i % 3 == 0 else 0.0))
+                  for i in range(15)] + [R_true @ about_z(np.radians(60)), R_true @ about_z(np.radians(100))])
+    mean = jaw_mean_rotation(R, near=R_true)
+    assert np.degrees(geo.rotation_distance(mean, R_true)) < 8
+    flipped = jaw_mean_rotation(R, near=R_true @ about_z(np.pi))
+    assert np.degrees(geo.rotation_distance(flipped, R_true @ about_z(np.pi))) < 8
+
+
+def test_the_keypose_takes_the_mean_rotation_around_its_event(demo):
+    """One frame's rotation at the grasp, turned 90 deg about the gripper's z, does not turn the keypose:
+    the frames around it outvote it."""
+    phases = demo_phases(demo)
+    close = next(e for e in demo.events if e["event"] == "close")
+    odd = replace(demo, T_obj_gripper=demo.T_obj_gripper.copy())
+    i = int(np.searchsorted(demo.frames, close["frame"]))
+    odd.T_obj_gripper[i, :3, :3] = odd.T_obj_gripper[i, :3, :3] @ geo.axis_angle_to_matrix([0.0, 0.0, np.pi / 2])
+    k0, k1 = demo_phases(odd).keyposes()[0], phases.keyposes()[0]
+    assert np.degrees(geo.rotation_distance(k0[:3, :3], k1[:3, :3])) < 10

@@ -38,6 +38,12 @@ TIP_BELOW, TABLE_GAP = 0.007, 0.003  # m: where fingertips closing from above go
 FINGER_HALF_WIDTH = 0.01  # m: the pads' half width (sim/robot.py): points this near the jaws' plane lie between them
 PAD_LENGTH, JAW_OPENING = 0.045, 0.08  # m: the pads' length back from the fingertips, the jaws' widest opening
 FIXED_REACH = 0.03  # m: how far along the pads' width a close on a fixed object may slide onto what it pinches
+# s either side of a gripper event: the frames whose mean rotation is the event's keypose's.  A pinch's
+# closing axis comes from two fingertips a centimetre or two apart, so it turns by tens of degrees from
+# one frame to the next where they are pinched or half hidden (pull-drawer's tab, reappearing after 17
+# frames hidden: 130 deg, then 81 and 47), and the pose at one instant can put the jaws along a fin
+# instead of across it (74 deg off the true grasp's; over these frames 11).
+KEY_ROTATION_WINDOW = 0.5
 FACING_FROM = 0.05  # m: a hand starting this far out (table plane) from an object shows the side it came from
 STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gripper closed (1), progress (1)
 
@@ -199,6 +205,11 @@ def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases
     slot = lambda x: np.round((x - t[0]) / dt)  # noqa: E731 -- the grid sample an event takes the place of
     times = np.sort(np.concatenate([times[~np.isin(slot(times), slot(event_t))], event_t]))
     G = _interpolate_poses(t, demo.T_obj_gripper, times)
+    for te in event_t:
+        near = np.abs(t - te) <= KEY_ROTATION_WINDOW
+        if near.sum() >= 3:
+            at = np.isclose(times, te)
+            G[at, :3, :3] = jaw_mean_rotation(demo.T_obj_gripper[near, :3, :3], G[at][0, :3, :3])
     frames = np.clip(np.round(times * demo.fps).astype(int), 0, demo.n_frames - 1)
     phase = np.searchsorted(event_t, times, side="right")  # events passed (an event's own sample: after it)
     closed = np.array([_closed_after(demo.events[:k]) for k in phase])
@@ -220,6 +231,25 @@ def demo_phases(demo: Demo, dt: float = COARSE_DT, dwell: int = 1) -> DemoPhases
     others = {o: T_main[o][frames][idx] for o in demo.objects}
     return DemoPhases(references=refs, clouds=clouds, T_obj_gripper=G[idx], T_obj_other=others, closed=closed[idx],
                       phase=phase[idx], T_first_other=T_first, facing=facing)
+
+
+def jaw_mean_rotation(R: np.ndarray, near: np.ndarray, outlier: float = np.radians(45)) -> np.ndarray:
+    """The mean (scipy's chordal one) of a parallel gripper's rotations ``R`` (N, 3, 3), each taken as
+    itself or turned half a turn about its z, whichever is nearer the others (the same jaws: thumb and
+    index swapped), after dropping those over ``outlier`` from the medoid; returned in the sign nearer
+    ``near``."""
+    half = np.diag([-1.0, -1.0, 1.0])
+    both = np.stack([R, R @ half])  # (2, N, 3, 3)
+
+    def angle(A, B):  # rotation angle between A (..., 3, 3) and B (3, 3)
+        return np.arccos(np.clip((np.einsum("...ij,ij->...", A, B) - 1) / 2, -1.0, 1.0))
+
+    pair = np.minimum(*(np.arccos(np.clip((np.einsum("nij,mij->nm", b, R) - 1) / 2, -1.0, 1.0)) for b in both))
+    medoid = R[int(np.argmin(pair.sum(axis=1)))]
+    aligned = np.where((angle(both[1], medoid) < angle(both[0], medoid))[:, None, None], both[1], both[0])
+    keep = angle(aligned, medoid) <= outlier
+    mean = Rotation.from_matrix(aligned[keep]).mean().as_matrix()
+    return mean if angle(mean, near) <= angle(mean @ half, near) else mean @ half
 
 
 def _closed_after(events: list[dict]) -> bool:
