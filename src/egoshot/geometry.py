@@ -75,8 +75,8 @@ def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """wxyz unit quaternion with non-negative w (the canonical one of the pair +-q)."""
     R = np.asarray(R, dtype=float)
-    if R.shape == (3, 3):  # one rotation, as the control loop converts several each step: MuJoCo's
-        q = np.empty(4)    # conversion takes 2 us where scipy's takes 300
+    if R.shape == (3, 3):  # one rotation, as the control loop converts several each step: through
+        q = np.empty(4)    # MuJoCo's conversion this takes 9 us, through scipy's 160 (measured here)
         mujoco.mju_mat2Quat(q, R.ravel())
     else:
         q = _xyzw_to_wxyz(Rotation.from_matrix(R).as_quat())

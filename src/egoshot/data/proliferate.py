@@ -42,7 +42,7 @@ FIXED_REACH = 0.03  # m: how far along the pads' width a close on a fixed object
 # closing axis comes from two fingertips a centimetre or two apart, so it turns by tens of degrees from
 # one frame to the next where they are pinched or half hidden (pull-drawer's tab, reappearing after 17
 # frames hidden: 130 deg, then 81 and 47), and the pose at one instant can put the jaws along a fin
-# instead of across it (74 deg off the true grasp's; over these frames 11).
+# instead of across it (74 deg off the true grasp's; the mean over the frames around it, 4).
 KEY_ROTATION_WINDOW = 0.5
 FACING_FROM = 0.05  # m: a hand starting this far out (table plane) from an object shows the side it came from
 STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gripper closed (1), progress (1)
