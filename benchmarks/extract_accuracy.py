@@ -38,7 +38,8 @@ def one(task: str, seed: int, motion: str, tmp: str) -> dict:
         s = score_extraction(rec.with_suffix(".demo"), rec)
         row.update({k: s[k] for k in ("object", "gripper_position_rmse_m", "approach_position_rmse_m",
                                        "gripper_rotation_error_deg", "events_in_order", "event_error_frames",
-                                       "segment_error_frames", "hand_detection_rate", "frames_kept_share",
+                                       "segment_error_frames", "keypose_position_error_m",
+                                       "keypose_rotation_error_deg", "hand_detection_rate", "frames_kept_share",
                                        "demo_events", "true_event_frames")})
         row["frames_per_second"] = round(demo.meta["frames_per_second"], 1)
     except UserError as e:
@@ -77,6 +78,9 @@ def main() -> None:
         "worst_event_error_frames": stat("event_error_frames", max),
         "median_segment_error_frames": stat("segment_error_frames", statistics.median),
         "worst_segment_error_frames": stat("segment_error_frames", max),
+        "median_keypose_position_error_m": stat("keypose_position_error_m", statistics.median),
+        "median_keypose_rotation_error_deg": stat("keypose_rotation_error_deg", statistics.median),
+        "worst_keypose_rotation_error_deg": stat("keypose_rotation_error_deg", max),
         "median_hand_detection_rate": stat("hand_detection_rate", statistics.median),
         "median_frames_kept_share": stat("frames_kept_share", statistics.median),
         "rows": rows}))

@@ -50,6 +50,9 @@ def test_grasp_keyframe_and_object_relative_approach(demo_path, rec):
     assert scores["object"] == "grape"  # the object the hand picks is the demo's interactive object
     # Up to the grasp, the camera's motion cancels: the approach in the grape's frame is right to ~1 cm.
     assert scores["approach_position_rmse_m"] < 0.015
+    # The poses the robot is taught to close and open at: within 2 cm of the true grasp's, and not turned
+    # across the jaws (measured: 9 mm, 30 deg; a grape's pinch turns freely about the jaws' axis).
+    assert scores["keypose_position_error_m"] < 0.02 and scores["keypose_rotation_error_deg"] < 45
     assert 0 < scores["frames_kept_share"] <= scores["hand_detection_rate"] <= 1  # kept frames have a hand
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from egoshot import geometry as geo
 from egoshot.data.demo import Demo
 from egoshot.data.extract import FAR
+from egoshot.data.proliferate import demo_phases
 from egoshot.errors import UserError
 from egoshot.motion.gripper import gripper_from_hand
 from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, gripper_events, interaction_segments,
@@ -100,6 +101,18 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
     kinds = [e["event"] for e in demo.events] == [e["event"] for e in truth_events]
     ev_err = [abs(a["frame"] - b["frame"]) for a, b in zip(demo.events, truth_events)] if kinds else []
 
+    # Keyposes: the poses the robot is taught to act the gripper at (proliferation's, from the demo), against
+    # the true gripper at the true events; rotation as a parallel gripper's (half a turn about z: the same jaws).
+    key_pos, key_rot = [], []
+    if kinds and demo.events:
+        phases = demo_phases(demo)
+        for k, e in enumerate(truth_events):
+            K = T_true_demo @ phases.T_obj_gripper[int(np.argmax(phases.phase == k + 1))]
+            G = np.linalg.inv(true_poses[main][e["frame"]]) @ G_world[e["frame"]]
+            key_pos.append(float(np.linalg.norm(K[:3, 3] - G[:3, 3])))
+            key_rot.append(float(np.degrees(min(geo.rotation_distance(K[:3, :3] @ R, G[:3, :3])
+                                                for R in (np.eye(3), np.diag([-1.0, -1.0, 1.0]))))))
+
     # Segments: PELT on the true signals, with the demo's settings, against the demo's segments.
     seg_config = SegmentConfig(**demo.meta.get("config", {}).get("segments", {}))
     true_dist = np.minimum(contact_gaps(truth)[1][:, f].min(axis=0), FAR)
@@ -118,6 +131,8 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
         "events_found": len(demo.events), "events_true": len(truth_events),
         "event_error_frames": int(max(ev_err)) if ev_err else None,
         "segment_error_frames": int(max(seg_err)) if seg_err else None,
+        "keypose_position_error_m": max(key_pos) if key_pos else None,
+        "keypose_rotation_error_deg": max(key_rot) if key_rot else None,
         # Found by the detector, and kept (the same hand, lifted, the camera's pose known): apart, they
         # tell a hand the detector missed from frames lost to the scene odometry.
         "hand_detection_rate": demo.meta["frames_found"] / len(demo.hand_visible) if "frames_found" in demo.meta
