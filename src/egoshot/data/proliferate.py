@@ -44,6 +44,7 @@ FIXED_REACH = 0.03  # m: how far along the pads' width a close on a fixed object
 # frames hidden: 130 deg, then 81 and 47), and the pose at one instant can put the jaws along a fin
 # instead of across it (74 deg off the true grasp's; the mean over the frames around it, 4).
 KEY_ROTATION_WINDOW = 0.5
+HALF_TURN = np.diag([-1.0, -1.0, 1.0])  # about the gripper's z: the same parallel jaws, thumb and index swapped
 FACING_FROM = 0.05  # m: a hand starting this far out (table plane) from an object shows the side it came from
 STATE_DIM = 11  # ee position (3) and 6D rotation (6) in the reference frame, gripper closed (1), progress (1)
 
@@ -238,18 +239,24 @@ def jaw_mean_rotation(R: np.ndarray, near: np.ndarray, outlier: float = np.radia
     itself or turned half a turn about its z, whichever is nearer the others (the same jaws: thumb and
     index swapped), after dropping those over ``outlier`` from the medoid; returned in the sign nearer
     ``near``."""
-    half = np.diag([-1.0, -1.0, 1.0])
-    both = np.stack([R, R @ half])  # (2, N, 3, 3)
-
-    def angle(A, B):  # rotation angle between A (..., 3, 3) and B (3, 3)
-        return np.arccos(np.clip((np.einsum("...ij,ij->...", A, B) - 1) / 2, -1.0, 1.0))
-
-    pair = np.minimum(*(np.arccos(np.clip((np.einsum("nij,mij->nm", b, R) - 1) / 2, -1.0, 1.0)) for b in both))
+    both = np.stack([R, R @ HALF_TURN])  # (2, N, 3, 3)
+    pair = np.minimum(*(_angles(b[:, None], R[None]) for b in both))  # (N, N)
     medoid = R[int(np.argmin(pair.sum(axis=1)))]
-    aligned = np.where((angle(both[1], medoid) < angle(both[0], medoid))[:, None, None], both[1], both[0])
-    keep = angle(aligned, medoid) <= outlier
+    aligned = np.where((_angles(both[1], medoid) < _angles(both[0], medoid))[:, None, None],
+                       both[1], both[0])
+    keep = _angles(aligned, medoid) <= outlier
     mean = Rotation.from_matrix(aligned[keep]).mean().as_matrix()
-    return mean if angle(mean, near) <= angle(mean @ half, near) else mean @ half
+    return mean if _angles(mean, near) <= _angles(mean @ HALF_TURN, near) else mean @ HALF_TURN
+
+
+def jaw_rotation_distance(A: np.ndarray, B: np.ndarray) -> float:
+    """The angle (rad) between two parallel grippers' rotations, half a turn about z being the same jaws."""
+    return min(geo.rotation_distance(A, B), geo.rotation_distance(A @ HALF_TURN, B))
+
+
+def _angles(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``geo.rotation_distance`` broadcast over rotations A and B (..., 3, 3)."""
+    return np.arccos(np.clip(((A * B).sum(axis=(-2, -1)) - 1) / 2, -1.0, 1.0))
 
 
 def _closed_after(events: list[dict]) -> bool:

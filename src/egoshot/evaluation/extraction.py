@@ -25,7 +25,7 @@ import numpy as np
 from egoshot import geometry as geo
 from egoshot.data.demo import Demo
 from egoshot.data.extract import FAR
-from egoshot.data.proliferate import demo_phases
+from egoshot.data.proliferate import demo_phases, jaw_rotation_distance
 from egoshot.errors import UserError
 from egoshot.motion.gripper import gripper_from_hand
 from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, gripper_events, interaction_segments,
@@ -110,8 +110,7 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
             K = T_true_demo @ phases.T_obj_gripper[int(np.argmax(phases.phase == k + 1))]
             G = np.linalg.inv(true_poses[main][e["frame"]]) @ G_world[e["frame"]]
             key_pos.append(float(np.linalg.norm(K[:3, 3] - G[:3, 3])))
-            key_rot.append(float(np.degrees(min(geo.rotation_distance(K[:3, :3] @ R, G[:3, :3])
-                                                for R in (np.eye(3), np.diag([-1.0, -1.0, 1.0]))))))
+            key_rot.append(float(np.degrees(jaw_rotation_distance(K[:3, :3], G[:3, :3]))))
 
     # Segments: PELT on the true signals, with the demo's settings, against the demo's segments.
     seg_config = SegmentConfig(**demo.meta.get("config", {}).get("segments", {}))
