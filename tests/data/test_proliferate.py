@@ -234,9 +234,10 @@ def test_the_robot_grasp_straddles_the_objects_middle_along_the_jaws():
 
 def test_a_close_on_a_fixed_object_slides_onto_the_fin_it_pinches():
     """A case: a 20 cm lid and, at its front edge, a fin 4 cm long and 1.6 cm thick.  A pinch seen 1.5 cm
-    behind the fin's middle puts the pads on the lid behind it: the pose slides along the pads' width
-    onto the middle of the fin.  Over the lid's middle (nothing thinner than the jaws within reach) and
-    on a portable object the pose is the hand's."""
+    behind the fin's middle and 1.2 cm to its side puts the pads on the lid behind it, and would close
+    one finger on the fin: the pose slides along the pads' width onto the middle of the fin, and along
+    the closing axis the jaws centre on it.  Over the lid's middle (nothing thinner than the jaws within
+    reach) and on a portable object the pose is the hand's."""
     from egoshot.data.proliferate import FINGER_HALF_WIDTH, fixed_grasp
 
     rng = np.random.default_rng(0)
@@ -244,11 +245,12 @@ def test_a_close_on_a_fixed_object_slides_onto_the_fin_it_pinches():
     fin = rng.uniform([-0.14, -0.008, 0.08], [-0.1, 0.008, 0.104], (150, 3))
     case = np.concatenate([lid, fin])
     down = np.diag([1.0, -1.0, -1.0])  # from above, the jaws closing across the fin (world y), pads along x
-    key = geo.make_T(down, [-0.105, 0.002, 0.088])
+    key = geo.make_T(down, [-0.105, 0.012, 0.088])
     grasp = fixed_grasp(key, case)
     assert -0.14 + FINGER_HALF_WIDTH - 1e-9 <= grasp[0, 3] <= -0.1 - FINGER_HALF_WIDTH + 1e-9  # the pads on the fin
     assert abs(grasp[0, 3] + 0.12) < 0.004  # its middle
-    assert np.allclose(grasp[1:3, 3], key[1:3, 3]) and np.allclose(grasp[:3, :3], down)
+    assert abs(grasp[1, 3]) < 0.002  # the jaws either side of it
+    assert grasp[2, 3] == key[2, 3] and np.allclose(grasp[:3, :3], down)
     over_lid = geo.make_T(down, [0.0, 0.0, 0.088])
     assert np.array_equal(fixed_grasp(over_lid, case), over_lid)
     assert np.array_equal(fixed_grasp(key, fin), key)  # 4 cm across: portable, robot_grasp's

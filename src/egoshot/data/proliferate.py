@@ -323,8 +323,11 @@ def fixed_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     behind the fin (open-box: traced, 0.8 cm short of it; in 10 of 10 trials the case stayed shut).
     Along the pads' width (the gripper's x) the pose slides, by up to ``FIXED_REACH``, onto the middle
     of the nearest stretch where the pads have (nearly) the most of the object's points between them
-    and none beside the jaws at that depth (a surface wider than the opening cannot be pinched).
-    Where there is none, the hand's pose.  Portable objects are ``robot_grasp``'s."""
+    and none beside the jaws at that depth (a surface wider than the opening cannot be pinched); along
+    the closing axis (y) it centres the jaws on those points: the fingers close together, so a fin
+    1.7 cm off the middle stops the near finger against it with the far one short of it, and the
+    lid's arc then pulls the fin out of that one-sided hold (open-box, traced).  Where there is no
+    such stretch, the hand's pose.  Portable objects are ``robot_grasp``'s."""
     if np.ptp(cloud[:, :2], axis=0).max() < PORTABLE_SIZE:
         return key
     local = (cloud - key[:3, 3]) @ key[:3, :3]  # the object's points in the gripper's frame
@@ -342,8 +345,11 @@ def fixed_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     good = np.flatnonzero(counts >= 0.8 * counts.max())  # sampled clouds: counts vary by a point or two
     runs = np.split(good, np.flatnonzero(np.diff(good) > 1) + 1)
     nearest = min(runs, key=lambda run: np.abs(shifts[run]).min())
+    dx = shifts[nearest].mean()
+    pinched = local[near & between & (np.abs(local[:, 0] - dx) < FINGER_HALF_WIDTH), 1]
+    dy = 0.5 * (pinched.min() + pinched.max()) if len(pinched) else 0.0
     out = key.copy()
-    out[:3, 3] += shifts[nearest].mean() * key[:3, 0]
+    out[:3, 3] += dx * key[:3, 0] + dy * key[:3, 1]
     return out
 
 
