@@ -79,6 +79,23 @@ def test_smooth_poses_keeps_rotations_orthonormal():
     assert err_out.mean() < 0.7 * err_in.mean()
 
 
+def test_smooth_poses_smooths_rotations_over_their_own_window():
+    """A slowly turning pinch with its jaw axis noisy (the fingertips close together) and its position
+    clean: a longer rotation window takes more of the rotation's noise and leaves the positions as the
+    position window has them."""
+    rng = np.random.default_rng(3)
+    m = 150
+    rv = np.outer(np.linspace(0, 0.5, m), [0.0, 1.0, 0.0])  # 29 deg over 5 s at 30 fps
+    p = np.outer(np.linspace(0, 1, m) ** 2, [0.2, 0.0, 0.1])
+    noisy = _poses(p, rv + rng.normal(0, 0.2, (m, 3)))
+    frames, truth = np.arange(m), Rotation.from_rotvec(rv)
+    short = smooth_poses(noisy, frames, window=25)
+    long = smooth_poses(noisy, frames, window=25, rotation_window=49)
+    err = lambda T: (Rotation.from_matrix(T[:, :3, :3]) * truth.inv()).magnitude().mean()  # noqa: E731
+    assert err(long) < 0.8 * err(short)
+    assert np.array_equal(long[:, :3, 3], short[:, :3, 3])
+
+
 def test_smooth_poses_does_not_smooth_across_a_break():
     """A position and rotation step exactly at a break frame stays a sharp step; without the break it is blurred."""
     m = 40

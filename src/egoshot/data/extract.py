@@ -90,9 +90,14 @@ class ExtractConfig:
     # Frames of the centred Savitzky-Golay filters: over 0.3 s (at 30 fps) for the signals that time events
     # and segments, over 0.8 s for the demo's trajectory.  The lift's error is about 1 cm a frame, and 9
     # frames leave half of it; 25 took the benchmark's median position error 1.37 -> 1.28 cm and rotation
-    # error 12.8 -> 10.3 deg (21-35 frames alike; 45 bend the hand's own motion).
+    # error 12.8 -> 10.3 deg (21-35 frames alike; 45 bend the hand's own motion).  Its rotations over
+    # 1.6 s: a pinch's jaw axis runs between fingertips 2 cm apart, so a lift's error turns it by 26 deg
+    # (median, raw, while open-box's lid is held) and it wandered 16-25 deg every 0.5 s where the true
+    # hand turned 1-3; 49 frames took the held frames' median error 11.1 -> 7.8 deg (pull-drawer 8.4 ->
+    # 6.6; 61 and 91 barely better) with the positions untouched.
     smoothing_window: int = 9
     trajectory_window: int = 25
+    rotation_window: int = 49
     depth_stride: int = 2  # use every 2nd depth pixel in rows and columns for the scene cloud
     hold_distance: float = 0.008  # m: the hand this close to an object => it moves with the hand
     events: EventConfig = field(default_factory=EventConfig)
@@ -570,7 +575,7 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     breaks = [e["frame"] for e in events]
     T_sig = smooth_poses(T_obj_grip_raw, frames, config.smoothing_window, breaks)
     w_sig = smooth_series(width[:, None], frames, config.smoothing_window, breaks)[:, 0]
-    T_obj_grip = smooth_poses(T_obj_grip_raw, frames, config.trajectory_window, breaks)
+    T_obj_grip = smooth_poses(T_obj_grip_raw, frames, config.trajectory_window, breaks, config.rotation_window)
     width = smooth_series(width[:, None], frames, config.trajectory_window, breaks)[:, 0]
     closed = closed_status(frames, events)
     actions = directional_actions(T_obj_grip, frames, rec.fps, closed)

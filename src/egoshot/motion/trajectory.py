@@ -61,16 +61,18 @@ def smooth_series(x: np.ndarray, frames: np.ndarray, window: int, breaks=()) -> 
     return out
 
 
-def smooth_poses(T: np.ndarray, frames: np.ndarray, window: int, breaks=()) -> np.ndarray:
+def smooth_poses(T: np.ndarray, frames: np.ndarray, window: int, breaks=(),
+                 rotation_window: int | None = None) -> np.ndarray:
     """(M, 4, 4) poses at recording ``frames`` smoothed as ``smooth_series`` does: positions, and
-    rotations as sign-continuous quaternions, renormalised."""
+    rotations as sign-continuous quaternions, renormalised, over ``rotation_window`` frames (default
+    ``window``) within the same stretches."""
     out = T.copy()
     for run in runs(frames, breaks, max_gap=window // 2):
         p = smooth(hampel(T[run, :3, 3]), window, frames[run])
         q = Rotation.from_matrix(T[run, :3, :3]).as_quat()
         flip = np.cumprod(np.where(np.sum(q[1:] * q[:-1], axis=1) < 0, -1, 1))
         q[1:] *= flip[:, None]
-        q = smooth(hampel(q), window, frames[run])
+        q = smooth(hampel(q), rotation_window or window, frames[run])
         out[run, :3, :3] = Rotation.from_quat(q / np.linalg.norm(q, axis=1, keepdims=True)).as_matrix()
         out[run, :3, 3] = p
     return out
