@@ -48,6 +48,30 @@ def test_expert_succeeds_with_the_panda(kind):
 
 
 @pytest.mark.parametrize("kind", PRIMITIVES)
+def test_a_low_start_lifts_straight_off_and_the_expert_succeeds(kind):
+    """Started low over the table, clear of every object, the expert first rises straight up to LIFT_OFF
+    (no sideways drag from where a previous step let go), then does the primitive."""
+    from egoshot.sim.primitives import LIFT_OFF, LOW_START_CLEAR, LOW_START_Z
+
+    env = make_primitive(kind, robot="gripper", low_starts=1.0)
+    env.reset(seed=6)
+    start = env.ee_T()[:3, 3]
+    assert LOW_START_Z[0] - 0.005 < start[2] < LOW_START_Z[1] + 0.005
+    assert all(np.linalg.norm(env.body_T(o)[:2, 3] - start[:2]) > LOW_START_CLEAR for o in env.task.objects)
+    expert, lifted = env.task.expert(env), False
+    for _ in range(env.task.max_steps):
+        *_, info = env.step(expert(env))
+        p = env.ee_T()[:3, 3]
+        lifted |= p[2] > LIFT_OFF - 0.02
+        if not lifted:
+            assert np.linalg.norm(p[:2] - start[:2]) < 0.01, "moved sideways before lifting off"
+        if expert.done:
+            break
+    assert info["is_success"], f"{kind} ({info['variant']}): {info['subtasks']}"
+    env.close()
+
+
+@pytest.mark.parametrize("kind", PRIMITIVES)
 def test_idle_robot_fires_no_subtask(kind):
     env = make_primitive(kind, robot="gripper")
     env.reset(seed=5)

@@ -169,8 +169,9 @@ def episode_seed(seed: int, kind: str, index: int, attempt: int = 0) -> int:
 
 
 def generate_pretraining(out: Path, episodes_per_primitive: int, seed: int = 0, kinds=None,
-                         progress: bool = True, robot: str = "gripper") -> list[Path]:
-    """Record ``episodes_per_primitive`` successful demos of each primitive into ``out/{kind}-{i:04d}``.
+                         progress: bool = True, robot: str = "gripper", low_starts: float = 0.0) -> list[Path]:
+    """Record ``episodes_per_primitive`` successful demos of each primitive into ``out/{kind}-{i:04d}``,
+    ``low_starts`` of them starting low (``Primitive.start_pose``).
 
     Demos already there are kept (saves are atomic, so a folder there is complete): an interrupted
     generation resumes.  A failed expert episode is retried with the next seed, up to ATTEMPTS; a demo
@@ -189,7 +190,7 @@ def generate_pretraining(out: Path, episodes_per_primitive: int, seed: int = 0, 
         for kind, i in tqdm(jobs, desc="pretraining demos", unit="demo", disable=not progress):
             path = out / f"{kind}-{i:04d}"
             if not (path / "demo.npz").is_file():
-                env = envs.get(kind) or envs.setdefault(kind, make_primitive(kind, robot))
+                env = envs.get(kind) or envs.setdefault(kind, make_primitive(kind, robot, low_starts))
                 demo = None
                 for attempt in range(ATTEMPTS):
                     demo = _record(env, kind, episode_seed(seed, kind, i, attempt))

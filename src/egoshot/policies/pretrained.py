@@ -38,6 +38,9 @@ class PretrainConfig:
     kinds: tuple[str, ...] = PRIMITIVE_KINDS
     demos_per_kind: int = 20
     episodes_per_demo: int = 5  # proliferated from each demo
+    # Of the demos, those starting low over the table, clear of the objects, and lifting off first
+    # (``Primitive.start_pose``): in a task a primitive member takes over where the last step let go.
+    low_starts: float = 0.5
     seed: int = 0
     policy: DiffusionConfig = field(default_factory=DiffusionConfig)
     train: TrainConfig = PRESETS["quick"]
@@ -68,7 +71,7 @@ def pretrained_policy(config: PretrainConfig = PretrainConfig(), cache: Path | N
         return DiffusionPolicy.load(folder / "policy")
     folder.mkdir(parents=True, exist_ok=True)
     demos = generate_pretraining(folder / "data", config.demos_per_kind, seed=config.seed, kinds=list(config.kinds),
-                                 progress=progress)
+                                 progress=progress, low_starts=config.low_starts)
     episodes = []
     for i, path in enumerate(demos):
         episodes += proliferate(Demo.load(path), config.proliferation(i))

@@ -46,6 +46,9 @@ STIFF = [0.01, 1.0]  # contact time constant: stiffer than MuJoCo's default, lit
 REGION = np.array([[0.38, -0.2], [0.62, 0.2]])  # where free objects stand: in reach of the Panda
 SPACING = 0.15  # m between object centres: the 19 cm palm clears a neighbour when grasping
 FAR = 0.15  # m: fingertip distances are capped here
+LOW_START_Z = (0.03, 0.12)  # m: the fingertips' height over the table at a low start (``Primitive.start_pose``)
+LOW_START_CLEAR = 0.16  # m: a low start's distance from every object's centre (the crate's corners are 14 cm out)
+LIFT_OFF = 0.15  # m: the height a low start lifts to, straight up, before the primitive's first waypoint
 
 
 def _distractor_shape(variant: str) -> str:
@@ -147,7 +150,8 @@ class Primitive(Task):
     # a fixed object (as extraction does), so the pull or turn shows in the gripper's trajectory.
     anchored: ClassVar[tuple[str, ...]] = ()
 
-    def __init__(self):
+    def __init__(self, low_starts: float = 0.0):
+        self.low_starts = low_starts  # the share of episodes starting low (``start_pose``)
         self.shape: dict[str, str] = {}  # free object -> its shape this episode
         self.size: dict[str, np.ndarray] = {}  # free object -> its half sizes this episode
 
@@ -174,6 +178,33 @@ class Primitive(Task):
 
     def rest_z(self, name: str) -> float:
         return half_height(self.shape[name], self.size[name])
+
+    def start_pose(self, env: TaskEnv, rng: np.random.Generator) -> np.ndarray:
+        """Home (a little varied), or in ``low_starts`` of the episodes low over the table, clear of the
+        scene's objects, top-down at any yaw: where the previous step of a task lets go and this
+        primitive takes over (pull-drawer's reach for its part starts at the drawer's tab; a member
+        that only knew starts from home slid the open fingers sideways off the tab and dragged it)."""
+        home = super().start_pose(env, rng)
+        if not self.low_starts or rng.uniform() >= self.low_starts:
+            return home
+        mujoco.mj_forward(env.model, env.data)  # the objects' poses as reset just set them
+        centres = np.array([env.body_T(o)[:2, 3] for o in self.objects])
+        for _ in range(100):
+            p = np.array([*rng.uniform(REGION[0], REGION[1]), rng.uniform(*LOW_START_Z)])
+            if np.linalg.norm(centres - p[:2], axis=1).min() > LOW_START_CLEAR:
+                return top_down(p, rng.uniform(-np.pi / 2, np.pi / 2))
+        return home
+
+    def expert(self, env: TaskEnv) -> WaypointExpert:
+        """The primitive's waypoints, after a lift straight up to LIFT_OFF from a low start."""
+        T = env.ee_T()
+        if T[2, 3] >= LIFT_OFF - 0.01:
+            return WaypointExpert(self.waypoints(env))
+        up = geo.make_T(T[:3, :3], [T[0, 3], T[1, 3], LIFT_OFF])
+        return WaypointExpert([Waypoint(up, 0.0, speed=0.2, pos_tol=0.01, name="lift off")] + self.waypoints(env))
+
+    def waypoints(self, env: TaskEnv) -> list[Waypoint]:
+        raise NotImplementedError
 
 
     def free_spot(self, env: TaskEnv, rng: np.random.Generator, keep_out) -> np.ndarray:
@@ -210,14 +241,14 @@ class Reach(ObjectScene):
         above = ee[2] - self.top(env, "target")
         return bool(np.linalg.norm(ee[:2] - env.body_T("target")[:2, 3]) < 0.015 and 0.005 < above < 0.035)
 
-    def expert(self, env: TaskEnv) -> WaypointExpert:
+    def waypoints(self, env: TaskEnv) -> list[Waypoint]:
         p = env.body_T("target")[:3, 3].copy()
         p[2] = self.top(env, "target") + self.CLEARANCE
         yaw = self.grasp_pose(env, "target")[1]
-        return WaypointExpert([
+        return [
             Waypoint(top_down(p + [0, 0, 0.10], yaw), 0.0, speed=0.3, pos_tol=0.01, name="above"),
             Waypoint(top_down(p, yaw), 0.0, speed=0.12, hold=5, name="reach"),
-        ])
+        ]
 
 
 class Grasp(ObjectScene):
@@ -231,9 +262,9 @@ class Grasp(ObjectScene):
         held = env.grasped("object")
         return held if index == 0 else held and env.body_T("object")[2, 3] > self.rest_z("object") + self.LIFT
 
-    def expert(self, env: TaskEnv) -> WaypointExpert:
+    def waypoints(self, env: TaskEnv) -> list[Waypoint]:
         p, yaw = self.grasp_pose(env, "object")
-        return WaypointExpert(grasp_waypoints(p, yaw) + [lift_waypoint(p, yaw, 1.0, 0.12, "lift")])
+        return grasp_waypoints(p, yaw) + [lift_waypoint(p, yaw, 1.0, 0.12, "lift")]
 
 
 class Place(Primitive):
@@ -269,19 +300,19 @@ class Place(Primitive):
         return (self.on_pad(env) and env.touching("object", "pad") and still
                 and not env.finger_contact("object"))
 
-    def expert(self, env: TaskEnv) -> WaypointExpert:
+    def waypoints(self, env: TaskEnv) -> list[Waypoint]:
         p, yaw = self.grasp_pose(env, "object")
         pad = env.body_T("pad")[:3, 3]
         # The object's bottom a few mm above the pad: it stood on the table when grasped.
         drop = np.array([pad[0], pad[1], 2 * self.pad_half[2] + p[2] + 0.006])
         carry = np.array([pad[0], pad[1], drop[2] + 0.10])
-        return WaypointExpert(grasp_waypoints(p, yaw) + [
+        return grasp_waypoints(p, yaw) + [
             lift_waypoint(p, yaw, 1.0, 0.12, "lift"),
             Waypoint(top_down(carry, yaw), 1.0, speed=0.25, pos_tol=0.008, name="carry"),
             Waypoint(top_down(drop, yaw), 1.0, speed=0.1, name="lower"),
             Waypoint(top_down(drop, yaw), 0.0, hold=8, name="release"),
             lift_waypoint(drop, yaw, 0.0, 0.10, "retreat"),
-        ])
+        ]
 
 
 class Pull(Primitive):
@@ -342,15 +373,15 @@ class Pull(Primitive):
         lifted = env.ee_T()[2, 3] > self.grasp_point(env)[2] + 0.03
         return pulled and lifted and not env.finger_contact("crate_handle")
 
-    def expert(self, env: TaskEnv) -> WaypointExpert:
+    def waypoints(self, env: TaskEnv) -> list[Waypoint]:
         p = self.grasp_point(env)
         yaw = body_yaw(env, "crate")  # ee x along the rail: the fingers close across the fin
         pulled = p - env.body_T("crate")[:3, 0] * self.PULL
-        return WaypointExpert(grasp_waypoints(p, yaw, approach=0.08) + [
+        return grasp_waypoints(p, yaw, approach=0.08) + [
             Waypoint(top_down(pulled, yaw), 1.0, speed=0.1, pos_tol=0.006, name="pull"),
             Waypoint(top_down(pulled, yaw), 0.0, hold=8, name="release"),
             lift_waypoint(pulled, yaw, 0.0, 0.08, "retreat"),
-        ])
+        ]
 
 
 class Rotate(Primitive):
@@ -410,16 +441,16 @@ class Rotate(Primitive):
         lifted = env.ee_T()[2, 3] > env.body_T("dial_knob")[2, 3] + 2 * self.knob[1] + 0.03
         return self.turned(env) and lifted and not env.finger_contact("dial_knob")
 
-    def expert(self, env: TaskEnv) -> WaypointExpert:
+    def waypoints(self, env: TaskEnv) -> list[Waypoint]:
         p = env.body_T("dial_knob")[:3, 3] + [0, 0, 0.004]  # fingertips just over the base
         yaw = wrap_grasp_yaw(body_yaw(env, "dial_knob"))  # ee x along the pointer
         # Turn toward yaw 0 and past it: the hand's yaw stays within +-90 deg (the Panda's wrist).
         end = yaw - np.sign(yaw or 1.0) * self.TURN
-        return WaypointExpert(grasp_waypoints(p, yaw, approach=0.08) + [
+        return grasp_waypoints(p, yaw, approach=0.08) + [
             Waypoint(top_down(p, end), 1.0, angular_speed=1.0, rot_tol=0.03, hold=3, name="turn"),
             Waypoint(top_down(p, end), 0.0, hold=8, name="release"),
             lift_waypoint(p, end, 0.0, 0.08, "retreat"),
-        ])
+        ]
 
 
 def _solid_geoms(model: mujoco.MjModel, root: str) -> list[int]:
@@ -453,8 +484,9 @@ class TipDistance:
 PRIMITIVES: dict[str, type[Primitive]] = {cls.name: cls for cls in (Reach, Grasp, Place, Pull, Rotate)}
 
 
-def make_primitive(kind: str, robot: str = "gripper", **kwargs) -> TaskEnv:
-    """A new environment for the primitive ``kind`` (a key of PRIMITIVES)."""
+def make_primitive(kind: str, robot: str = "gripper", low_starts: float = 0.0, **kwargs) -> TaskEnv:
+    """A new environment for the primitive ``kind`` (a key of PRIMITIVES), ``low_starts`` of its
+    episodes starting low (``Primitive.start_pose``)."""
     if kind not in PRIMITIVES:
         raise ValueError(f"unknown primitive {kind!r}: choose one of {', '.join(PRIMITIVES)}")
-    return TaskEnv(PRIMITIVES[kind](), robot=robot, **kwargs)
+    return TaskEnv(PRIMITIVES[kind](low_starts), robot=robot, **kwargs)
