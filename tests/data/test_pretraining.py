@@ -1,5 +1,7 @@
 """Pretraining primitives: experts that succeed, and their demos in the demo format."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -69,6 +71,30 @@ def test_a_low_start_lifts_straight_off_and_the_expert_succeeds(kind):
             break
     assert info["is_success"], f"{kind} ({info['variant']}): {info['subtasks']}"
     env.close()
+
+
+def test_pretraining_episodes_start_where_the_expert_did():
+    """A primitive's proliferated episodes (from_demo_start) begin at its expert's start relative to the
+    object, a low one too, and rise straight off from there; a person's demo gets an approach from the
+    robot's start pose above the table instead."""
+    from egoshot.data.proliferate import proliferate
+    from egoshot.policies.pretrained import PretrainConfig
+    from egoshot.sim.primitives import LIFT_OFF
+
+    env = make_primitive("grasp", robot="gripper", low_starts=1.0)
+    demo = pretraining._record(env, "grasp", 1001)
+    env.close()
+    config = PretrainConfig().proliferation(0)
+    assert config.from_demo_start
+    start = demo.T_obj_gripper[0, :3, 3]
+    for ep in proliferate(demo, dataclasses.replace(config, episodes=3, recoveries=0)):
+        T_obj = ep.T_world_obj["object"]
+        first = (np.linalg.inv(T_obj) @ ep.T_world_ee[0])[:3, 3]
+        assert np.allclose(first, ep.scale * start, atol=1e-6)
+        rise = ep.T_world_ee[1, :3, 3] - ep.T_world_ee[0, :3, 3]
+        assert rise[2] > 0.5 * (LIFT_OFF - ep.T_world_ee[0, 2, 3]) and np.linalg.norm(rise[:2]) < 0.01
+    person = proliferate(demo, dataclasses.replace(config, episodes=1, recoveries=0, from_demo_start=False))[0]
+    assert person.T_world_ee[0, 2, 3] > 0.3
 
 
 @pytest.mark.parametrize("kind", PRIMITIVES)

@@ -69,6 +69,12 @@ class ProliferationConfig:
     approach_speed: float = 0.12  # m/s from the start pose to where the robot joins the demo:
     join: float = 0.15  # m: its first phase's first pose this close to that phase's end (the person's hand
     #                     came from wherever it was; the robot comes from its start pose)
+    # A robot's own demo (a pretraining primitive) starts where its expert did, moved with the objects:
+    # no approach from ``start``, no join.  Its expert starts low where a task's previous step lets go
+    # and lifts off first; joined at 15 cm from its grasp, every episode was a straight descent from
+    # above, and in pull-drawer that member drove the fingers, just off the drawer's tab, on toward the
+    # part, dragging the drawer shut.
+    from_demo_start: bool = False
     # The demo's path at the robot's pace: a person moves faster than the arm may (the executor caps it
     # at 0.25 m/s, 1.5 rad/s); faster steps are split, so that every action is one the arm can follow.
     max_speed: float = 0.2  # m/s
@@ -510,7 +516,7 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     # The world trajectory, phase by phase, at the robot's pace.
     parts = []
     first = np.flatnonzero(phases.phase == 0)
-    if len(first):
+    if len(first) and not config.from_demo_start:
         T0 = phases.in_frame(phases.references[0], first)
         near = np.linalg.norm(T0[:, :3, 3] - T0[-1, :3, 3], axis=1) <= config.join
         first = first[int(np.argmax(near)):]  # from the first sample within ``join`` of the phase's end
@@ -541,8 +547,9 @@ def make_episode(phases: DemoPhases, config: ProliferationConfig, rng: np.random
     # As many steps as the move at approach_speed takes, and as the turn does within the arm's angular
     # limit (the cosine profile peaks at pi/2 times its mean).
     turn = np.linalg.norm(geo.matrix_to_axis_angle(T_ee[0, :3, :3] @ start[:3, :3].T))
-    n_app = max(2, int(np.ceil(np.linalg.norm(T_ee[0, :3, 3] - start[:3, 3]) / config.approach_speed / config.dt)),
-                int(np.ceil(np.pi / 2 * turn / config.max_angular_speed / config.dt)))
+    n_app = 0 if config.from_demo_start else max(
+        2, int(np.ceil(np.linalg.norm(T_ee[0, :3, 3] - start[:3, 3]) / config.approach_speed / config.dt)),
+        int(np.ceil(np.pi / 2 * turn / config.max_angular_speed / config.dt)))
     T_ee = np.concatenate([_approach(start, T_ee[0], n_app), T_ee])
     phase = np.concatenate([np.zeros(n_app, int), phases.phase[kept[source]]])
     closed = np.concatenate([np.zeros(n_app, bool), phases.closed[kept[source]]])

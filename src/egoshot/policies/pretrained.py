@@ -47,7 +47,7 @@ class PretrainConfig:
 
     def proliferation(self, demo_index: int) -> ProliferationConfig:
         return ProliferationConfig(episodes=self.episodes_per_demo, n_points=self.policy.n_points,
-                                   seed=self.seed + demo_index)
+                                   seed=self.seed + demo_index, from_demo_start=True)
 
     def key(self) -> str:
         # The proliferation's settings too: a policy trained on other episodes is another policy.
