@@ -206,7 +206,6 @@ class Primitive(Task):
     def waypoints(self, env: TaskEnv) -> list[Waypoint]:
         raise NotImplementedError
 
-
     def free_spot(self, env: TaskEnv, rng: np.random.Generator, keep_out) -> np.ndarray:
         """A spot in REGION outside ``keep_out(xy) -> bool`` (a mechanism's footprint and path)."""
         for _ in range(10000):
