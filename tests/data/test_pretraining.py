@@ -82,7 +82,7 @@ def test_pretraining_episodes_start_where_the_expert_did():
     from egoshot.sim.primitives import LIFT_OFF
 
     env = make_primitive("grasp", robot="gripper", low_starts=1.0)
-    demo = pretraining._record(env, "grasp", 1001)
+    demo = record_primitive("grasp", seed=1001, env=env)
     env.close()
     config = PretrainConfig().proliferation(0)
     assert config.from_demo_start

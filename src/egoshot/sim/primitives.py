@@ -200,8 +200,8 @@ class Primitive(Task):
         T = env.ee_T()
         if T[2, 3] >= LIFT_OFF - 0.01:
             return WaypointExpert(self.waypoints(env))
-        up = geo.make_T(T[:3, :3], [T[0, 3], T[1, 3], LIFT_OFF])
-        return WaypointExpert([Waypoint(up, 0.0, speed=0.2, pos_tol=0.01, name="lift off")] + self.waypoints(env))
+        lift = lift_waypoint(T[:3, 3], np.arctan2(T[1, 0], T[0, 0]), 0.0, LIFT_OFF - T[2, 3], "lift off")
+        return WaypointExpert([lift] + self.waypoints(env))
 
     def waypoints(self, env: TaskEnv) -> list[Waypoint]:
         raise NotImplementedError
