@@ -277,3 +277,13 @@ def test_an_object_goes_with_a_hand_hidden_since_it_was_at_it_not_one_seen_elsew
     assert not tracking._may_have_taken(0, 402)
     tracking._pinch_seen(0, 410, REACH / 2, T_cam_obj)  # back at it
     assert tracking._may_have_taken(0, 411)
+
+
+def test_a_corrupt_demo_is_a_user_error(tmp_path):
+    """A demo folder whose files are garbage is refused with a message, not a traceback."""
+    from egoshot.errors import UserError
+
+    (tmp_path / "demo.json").write_text("garbage")
+    (tmp_path / "demo.npz").write_bytes(b"x")
+    with pytest.raises(UserError, match="not a readable demo"):
+        Demo.load(tmp_path)

@@ -80,12 +80,16 @@ class Demo:
         path = Path(path)
         if not (path / "demo.npz").is_file() or not (path / "demo.json").is_file():
             raise UserError(f"{path} is not a demo (no demo.npz / demo.json); make one with egoshot extract")
-        doc = json.loads((path / "demo.json").read_text())
-        with np.load(path / "demo.npz") as z:
-            arrays = {k: z[k] for k in ARRAYS}
-            others = {k[len("T_obj_"):]: z[k] for k in z.files if k.startswith("T_obj_") and k != "T_obj_gripper"}
-        clouds = {p.stem: np.load(p) for p in sorted((path / "clouds").glob("*.npy"))}
-        meta = json.loads((path / "meta.json").read_text()) if (path / "meta.json").is_file() else {}
-        return cls(fps=doc["fps"], **arrays, events=doc["events"], segments=doc["segments"],
-                   change_points=doc["change_points"], objects=doc["objects"], T_obj_other=others, clouds=clouds,
-                   camera=doc["camera"], meta=meta)
+        try:
+            doc = json.loads((path / "demo.json").read_text())
+            with np.load(path / "demo.npz") as z:
+                arrays = {k: z[k] for k in ARRAYS}
+                others = {k[len("T_obj_"):]: z[k] for k in z.files if k.startswith("T_obj_") and k != "T_obj_gripper"}
+            clouds = {p.stem: np.load(p) for p in sorted((path / "clouds").glob("*.npy"))}
+            meta = json.loads((path / "meta.json").read_text()) if (path / "meta.json").is_file() else {}
+            return cls(fps=doc["fps"], **arrays, events=doc["events"], segments=doc["segments"],
+                       change_points=doc["change_points"], objects=doc["objects"], T_obj_other=others,
+                       clouds=clouds, camera=doc["camera"], meta=meta)
+        except (OSError, ValueError, KeyError, TypeError) as e:  # bad JSON, zip or arrays; fields missing
+            raise UserError(f"{path} is not a readable demo ({type(e).__name__}: {e}); make it again with egoshot "
+                            "extract") from None
