@@ -80,7 +80,7 @@ def main() -> None:
         out = args.out or tmp
         n = len(args.tasks)
         with ProcessPoolExecutor(args.jobs) as pool:
-            # Each run evaluates its systems on the cores the runs at once leave it.
+            # Each run runs its stages on the cores the runs at once leave it.
             eval_jobs = max(1, (os.cpu_count() or 1) // args.jobs)
             rows = list(pool.map(one, args.tasks, [args.preset] * n, [args.seed] * n, [args.trials] * n, [out] * n,
                                  [args.ablations] * n, [eval_jobs] * n))

@@ -141,8 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "existing one is resumed (its finished stages kept), or started afresh with --force")
     rn.add_argument("--trials", type=_positive, default=40, help="per system (the paper's protocol: 40)")
     rn.add_argument("--no-ablations", action="store_true", help="skip the ablation table")
-    rn.add_argument("--jobs", type=_positive, default=2, help="systems evaluated at once, a process each "
-                    "(default 2: one per core of a 2-core machine)")
+    rn.add_argument("--jobs", type=_positive, default=2, help="stages run at once (trainings, systems' "
+                    "evaluations), a process each (default 2: one per core of a 2-core machine)")
     rn.add_argument("--force", action="store_true", help="start --out afresh if it exists")
     rn.add_argument("--json", action="store_true", help="print the full system's evaluation JSON, "
                     "with the baselines', as the last line")

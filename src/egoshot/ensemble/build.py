@@ -22,7 +22,7 @@ from egoshot.ensemble.bagging import Ensemble
 from egoshot.ensemble.morphology import MorphologyConfig, MorphologyEncoder, train_morphology
 from egoshot.errors import UserError
 from egoshot.io import atomic_folder
-from egoshot.policies.diffusion.modeling import DiffusionPolicy
+from egoshot.policies.diffusion.modeling import DiffusionConfig, DiffusionPolicy
 from egoshot.policies.pretrained import PretrainConfig, pretrained_folder, pretrained_policy
 from egoshot.policies.training import PRESETS
 
@@ -35,6 +35,15 @@ def _prototype(encoder: MorphologyEncoder, clouds: list[np.ndarray]) -> torch.Te
     return F.normalize(encoder.embed(clouds).mean(dim=0), dim=0)
 
 
+def member_configs(policy: DiffusionConfig, preset: str = "quick",
+                   demos_per_kind: int = PretrainConfig.demos_per_kind,
+                   groups: dict[str, tuple[str, ...]] = PRETRAINED_GROUPS) -> dict[str, PretrainConfig]:
+    """The pretrained members of an ensemble whose egocentric policy is configured as ``policy``: they
+    share its architecture, and are trained with the training ``preset``."""
+    return {name: PretrainConfig(kinds=kinds, policy=policy, train=PRESETS[preset], demos_per_kind=demos_per_kind)
+            for name, kinds in groups.items()}
+
+
 def build_ensemble(bundle, bundle_path: str | Path, cache: Path | None = None,
                    morphology: MorphologyConfig = MorphologyConfig(), progress: bool = False,
                    groups: dict[str, tuple[str, ...]] = PRETRAINED_GROUPS, preset: str = "quick",
@@ -42,9 +51,7 @@ def build_ensemble(bundle, bundle_path: str | Path, cache: Path | None = None,
     """Train (or load from the cache) the pretrained members (with the training ``preset``) and the
     morphology encoder, and save the ensemble into ``bundle_path/ensemble``."""
     members, member_clouds = {}, {}
-    for name, kinds in groups.items():
-        config = PretrainConfig(kinds=kinds, policy=bundle.policy.config, train=PRESETS[preset],
-                                demos_per_kind=demos_per_kind)
+    for name, config in member_configs(bundle.policy.config, preset, demos_per_kind, groups).items():
         members[name] = pretrained_policy(config, cache, progress)
         member_clouds[name] = [c for d in sorted((pretrained_folder(config, cache) / "data").iterdir())
                                for c in Demo.load(d).clouds.values()]

@@ -13,6 +13,10 @@ resumes where it stopped; the training inside a stage resumes from its checkpoin
                    seeds from ``EVAL_SEED + 1000 * seed``, never used in development or training;
 6. ``report.md``   the tables (systems and baselines as the paper's Table 1, the fine controllers as
                    its Table 2, the ablations as its Table 3), ``plots/`` and ``rollout.mp4``.
+
+The stages after the demo run side by side, one per core, each once those it needs are done
+(``_plan``): the baselines train beside the egocentric policy, and systems are evaluated while SAC
+trains.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ class RunConfig:
     trials: int = TRIALS
     fine_steps: int = 20_000
     ablations: bool = True
-    jobs: int = 2  # systems evaluated at once, each in a process of its own (one per core)
+    jobs: int = 2  # stages (trainings, systems' evaluations) at once, each in a process of its own: one per core
 
 
 def _stage(name: str, progress: bool) -> None:
@@ -52,14 +56,7 @@ def _stage(name: str, progress: bool) -> None:
 def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool = True) -> dict:
     """Run every stage (see the module docstring); returns the evaluation JSON of the full system with
     each baseline's under ``baselines`` and each ablation's under ``ablations``."""
-    import torch
-
-    from egoshot.control.executor import CoarseExecutor
     from egoshot.data.extract import ExtractConfig, extract, write_demo
-    from egoshot.ensemble.build import build_ensemble, load_ensemble
-    from egoshot.ensemble.morphology import MorphologyConfig
-    from egoshot.policies.bundle import Bundle, train_bundle
-    from egoshot.refine.fine import FineConfig, train_fine
     from egoshot.sim import make
     from egoshot.sim.egocentric import SynthConfig, synthesize
 
@@ -76,85 +73,25 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     times = {}
-
-    def timed(name, fn, *args):
-        t = time.perf_counter()
-        result = fn(*args)
-        times[name] = round(time.perf_counter() - t, 1)
-        return result
-
-    rec, demo_path, bundle_path = out / "recording", out / "demo", out / "bundle"
+    rec, demo_path = out / "recording", out / "demo"
     if not (rec / "camera.json").is_file():
         _stage("synthesising the egocentric recording", progress)
-        timed("synth", lambda: synthesize(SynthConfig(task=config.task, seed=config.seed), rec, force=True,
-                                          progress=progress))
+        t = time.perf_counter()
+        synthesize(SynthConfig(task=config.task, seed=config.seed), rec, force=True, progress=progress)
+        times["synth"] = round(time.perf_counter() - t, 1)
     if not (demo_path / "demo.json").is_file():
         _stage("extracting the demo", progress)
-        demo = timed("extract", lambda: extract(rec, ExtractConfig(hands="simulated", seed=config.seed),
-                                                progress=progress))
-        write_demo(demo, rec, demo_path, force=True)
-
-    def trained(path: Path, **kwargs) -> Bundle:
-        if (path / "bundle.json").is_file():
-            return Bundle.load(path)
-        _stage(f"training {path.relative_to(out)}", progress)
-        resume = (path / "checkpoint").is_dir()
-        return timed(f"train {path.name}", lambda: train_bundle(
-            demo_path, path, preset=config.preset, seed=config.seed, resume=resume, force=not resume,
-            progress=progress, **kwargs))
-
-    bundle = trained(bundle_path)
-    if (bundle_path / "ensemble" / "ensemble.json").is_file():
-        ensemble = load_ensemble(bundle, bundle_path)
-    else:
-        _stage("building the ensemble (pretrained policies are trained once, then cached)", progress)
-        smoke = config.preset == "smoke"
-        ensemble = timed("ensemble", lambda: build_ensemble(
-            bundle, bundle_path, progress=progress, preset=config.preset, demos_per_kind=2 if smoke else 20,
-            morphology=MorphologyConfig(steps=20) if smoke else MorphologyConfig()))
-    fine_path = bundle_path / "fine"
-    if not (fine_path / "fine.json").is_file():
-        _stage("training the SAC fine controller", progress)
-        torch.set_num_threads(1)  # SAC's small networks: one thread is faster here
-        coarse = CoarseExecutor(bundle, seed=config.seed, policy=ensemble)
-        env = make(config.task, robot="panda")
-        fine = timed("fine", lambda: train_fine(env, coarse, FineConfig(steps=config.fine_steps, seed=config.seed),
-                                                progress=progress))
-        env.close()
-        fine.save(fine_path, overwrite=True)
-    trained(out / "baselines" / "bc", policy_kind="bc")
-
-    if config.ablations:
-        trained(out / "baselines" / "state-only", encoder="none")
-    systems = _systems(out, config)
-    todo = [n for n in systems if not (out / "results" / f"{_slug(n)}.json").is_file()]
-    results = {}
-    if todo:
-        _stage(f"evaluating {', '.join(todo)} ({config.trials} trials each, {min(config.jobs, len(todo))} at "
-               "a time)", progress)
         t = time.perf_counter()
-        if config.jobs > 1 and len(todo) > 1:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+        demo = extract(rec, ExtractConfig(hands="simulated", seed=config.seed), progress=progress)
+        times["extract"] = round(time.perf_counter() - t, 1)
+        write_demo(demo, rec, demo_path, force=True)
+    times.update(_run_stages(out, config, progress))
 
-            from tqdm import tqdm
-
-            # Fresh processes (spawn): a forked one would inherit the renderer's GL context and torch's threads.
-            with ProcessPoolExecutor(min(config.jobs, len(todo)), multiprocessing.get_context("spawn")) as pool:
-                jobs = [pool.submit(_evaluate_system, str(out), config, name, False) for name in todo]
-                for job in tqdm(as_completed(jobs), total=len(jobs), desc="systems evaluated", unit="system",
-                                disable=None if progress else True):
-                    job.result()
-        else:
-            for name in todo:
-                _evaluate_system(str(out), config, name, progress)
-        times["eval"] = round(time.perf_counter() - t, 1)
-    for name in systems:
-        results[name] = json.loads((out / "results" / f"{_slug(name)}.json").read_text())
-        times[f"eval {name}"] = round(results[name]["aggregated"]["eval_s"], 1)
+    systems = _systems(out, config)
+    results = {name: json.loads((out / "results" / f"{_slug(name)}.json").read_text()) for name in systems}
     _stage("writing the report", progress)
     env = make(config.task, robot="panda")
-    video = _rollout_video(env, systems["egoshot"][1](), config, out / "rollout.mp4")
+    video = _rollout_video(env, systems["egoshot"][2](), config, out / "rollout.mp4")
     env.close()
     summary = {**results["egoshot"],
                "baselines": {n: r for n, r in results.items() if systems[n][0] == "baseline"},
@@ -167,62 +104,230 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     return summary
 
 
+def _plan(out: Path, config: RunConfig) -> dict[str, tuple[str, ...]]:
+    """Every stage after the demo -> the stages it needs, in the order a free core takes the ready ones:
+    the full system's chain first (the longest), the rest filling the other core."""
+    from egoshot.ensemble.build import PRETRAINED_GROUPS
+
+    pretrained = tuple(f"pretrained {g}" for g in PRETRAINED_GROUPS)
+    plan = {"policy": (), **{p: () for p in pretrained}, "ensemble": ("policy", *pretrained),
+            "fine": ("ensemble",), "eval egoshot": ("fine",), "bc": ()}
+    if config.ablations:
+        plan["state-only"] = ()
+    plan.update({f"eval {name}": needs for name, (_, needs, _) in _systems(out, config).items()})
+    return plan
+
+
+def _done(out: Path, config: RunConfig, stage: str) -> bool:
+    """Whether ``stage``'s output is in ``out`` (each stage writes its output atomically, last)."""
+    if stage.startswith("pretrained "):
+        return (_pretrained_folder(config, stage.split(" ", 1)[1]) / "policy" / "config.json").is_file()
+    if stage.startswith("eval "):
+        return (out / "results" / f"{_slug(stage[5:])}.json").is_file()
+    return (out / {"policy": "bundle/bundle.json", "ensemble": "bundle/ensemble/ensemble.json",
+                   "fine": "bundle/fine/fine.json", "bc": "baselines/bc/bundle.json",
+                   "state-only": "baselines/state-only/bundle.json"}[stage]).is_file()
+
+
+def _pretrained_folder(config: RunConfig, group: str) -> Path:
+    from egoshot.policies.pretrained import pretrained_folder
+
+    return pretrained_folder(_member_configs(config)[group])
+
+
+def _member_configs(config: RunConfig) -> dict:
+    """The ensemble's pretrained members, as ``build_ensemble`` will ask for them."""
+    from egoshot.ensemble.build import member_configs
+    from egoshot.policies.bundle import bundle_policy_config
+
+    return member_configs(bundle_policy_config(), config.preset, demos_per_kind=2 if config.preset == "smoke" else 20)
+
+
+def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float]:
+    """Run the stages not yet done, each once those it needs are, at most ``config.jobs`` at a time,
+    each in a process of its own with one thread (two one-thread trainings side by side do more than
+    one on two threads: x1.5 on two, measured on the diffusion policy), or, with one job, in this
+    process in the plan's order.  Returns the seconds each took."""
+    import multiprocessing
+    import multiprocessing.connection
+
+    plan = _plan(out, config)
+    todo = [s for s in plan if not _done(out, config, s)]
+    times: dict[str, float] = {}
+    if not todo:
+        return times
+    if config.jobs == 1:
+        for stage in todo:
+            _stage(stage, progress)
+            t = time.perf_counter()
+            _do(str(out), config, stage, progress)
+            times[stage] = round(time.perf_counter() - t, 1)
+        return times
+    from tqdm import tqdm
+
+    # Fresh processes (spawn): a forked one would inherit the renderer's GL context and torch's threads.
+    context = multiprocessing.get_context("spawn")
+    running: dict[str, tuple] = {}
+    bar = tqdm(total=len(todo), desc="stages", unit="stage", disable=None if progress else True)
+    say = bar.write if progress else (lambda _: None)
+    try:
+        while todo or running:
+            ready = [s for s in todo if all(n not in todo and n not in running for n in plan[s])]
+            while ready and len(running) < config.jobs:
+                stage = ready.pop(0)
+                todo.remove(stage)
+                process = context.Process(target=_stage_process, args=(str(out), config, stage), name=stage)
+                process.start()
+                running[stage] = (process, time.perf_counter())
+                say(f"[{time.strftime('%H:%M:%S')}] {stage}: started")
+            multiprocessing.connection.wait([p.sentinel for p, _ in running.values()])
+            for stage, (process, t) in list(running.items()):
+                if process.exitcode is None:
+                    continue
+                del running[stage]
+                if process.exitcode != 0 or not _done(out, config, stage):
+                    raise UserError(f"the run's stage '{stage}' failed (exit code {process.exitcode}; its message "
+                                    f"is above): run again to resume {out}")
+                times[stage] = round(time.perf_counter() - t, 1)
+                bar.update()
+                say(f"[{time.strftime('%H:%M:%S')}] {stage}: done in {times[stage]:.0f} s")
+    finally:
+        for process, _ in running.values():  # on a failure or Ctrl-C: the others stop too
+            process.terminate()
+            process.join()
+        bar.close()
+    return times
+
+
+def _stage_process(out: str, config: RunConfig, stage: str) -> None:
+    """A stage in a process of its own: its user errors printed as the CLI prints them, exit code 2."""
+    import sys
+
+    import torch
+
+    torch.set_num_threads(1)
+    try:
+        _do(out, config, stage, progress=False)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _do(out: str, config: RunConfig, stage: str, progress: bool) -> None:
+    """Run one stage of the plan into ``out``; a training resumes from its checkpoint."""
+    import torch
+
+    from egoshot.policies.bundle import Bundle, train_bundle
+
+    out = Path(out)
+    trained = {"policy": ("bundle", {}), "bc": ("baselines/bc", {"policy_kind": "bc"}),
+               "state-only": ("baselines/state-only", {"encoder": "none"})}
+    if stage in trained:
+        path, kwargs = out / trained[stage][0], trained[stage][1]
+        resume = (path / "checkpoint").is_dir()
+        train_bundle(out / "demo", path, preset=config.preset, seed=config.seed, resume=resume, force=not resume,
+                     progress=progress, **kwargs)
+    elif stage.startswith("pretrained "):
+        from egoshot.policies.pretrained import pretrained_policy
+
+        pretrained_policy(_member_configs(config)[stage.split(" ", 1)[1]], progress=progress)
+    elif stage == "ensemble":
+        from egoshot.ensemble.build import build_ensemble
+        from egoshot.ensemble.morphology import MorphologyConfig
+
+        smoke = config.preset == "smoke"
+        build_ensemble(Bundle.load(out / "bundle"), out / "bundle", progress=progress, preset=config.preset,
+                       demos_per_kind=2 if smoke else 20,
+                       morphology=MorphologyConfig(steps=20) if smoke else MorphologyConfig())
+    elif stage == "fine":
+        from egoshot.control.executor import CoarseExecutor
+        from egoshot.ensemble.build import load_ensemble
+        from egoshot.refine.fine import FineConfig, train_fine
+        from egoshot.sim import make
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # SAC's small networks: one thread is faster here
+        bundle = Bundle.load(out / "bundle")
+        coarse = CoarseExecutor(bundle, seed=config.seed, policy=load_ensemble(bundle, out / "bundle"))
+        env = make(config.task, robot="panda")
+        fine = train_fine(env, coarse, FineConfig(steps=config.fine_steps, seed=config.seed), progress=progress)
+        env.close()
+        fine.save(out / "bundle" / "fine", overwrite=True)
+        torch.set_num_threads(threads)
+    elif stage.startswith("eval "):
+        _evaluate_system(str(out), config, stage[5:], progress)
+    else:
+        raise ValueError(f"no stage {stage!r}")
+
+
 def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-")
 
 
-@functools.lru_cache(maxsize=1)  # a worker evaluating several systems loads them once
 def _systems(out: Path, config: RunConfig) -> dict:
-    """name -> (group, executor factory): the full system, the baselines, the fine controllers
-    compared and the ablations, from what the stages saved in ``out``."""
+    """name -> (group, the stages it needs, executor factory): the full system, the baselines, the fine
+    controllers compared and the ablations, loading what the stages saved in ``out`` when made."""
     from egoshot.control.executor import CoarseExecutor
-    from egoshot.ensemble.build import load_ensemble
-    from egoshot.policies.bundle import Bundle
     from egoshot.policies.keypose import KeyposePolicy
-    from egoshot.refine.fine import FineController, ProportionalFine
+    from egoshot.refine.fine import ProportionalFine
 
-    bundle_path = out / "bundle"
-    bundle = Bundle.load(bundle_path)
-    ensemble, fine = load_ensemble(bundle, bundle_path), FineController.load(bundle_path / "fine")
-    bc = Bundle.load(out / "baselines" / "bc")
+    @functools.cache
+    def load(what: str):
+        from egoshot.ensemble.build import load_ensemble
+        from egoshot.policies.bundle import Bundle
+        from egoshot.refine.fine import FineController
+
+        if what == "ensemble":
+            return load_ensemble(load("bundle"), out / "bundle")
+        if what == "fine":
+            return FineController.load(out / "bundle" / "fine")
+        if what == "wide":
+            fine = load("fine")
+            return FineController(fine.model, fine.config, radius=UNCONSTRAINED)
+        return Bundle.load(out / {"bundle": "bundle", "bc": "baselines/bc", "state-only": "baselines/state-only"}[what])
+
     seed = config.seed
     systems = {
-        "egoshot": ("system", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble, fine=fine)),
-        "single egocentric DP": ("baseline", lambda: CoarseExecutor(bundle, seed=seed)),
-        "behaviour cloning": ("baseline", lambda: CoarseExecutor(bc, seed=seed)),
-        "classical control": ("baseline", lambda: CoarseExecutor(bundle, policy=KeyposePolicy(bundle))),
-        "fine: none": ("fine", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble)),
-        "fine: classical": ("fine", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble,
-                                                           fine=ProportionalFine())),
+        "egoshot": ("system", ("fine",), lambda: CoarseExecutor(load("bundle"), seed=seed, policy=load("ensemble"),
+                                                                fine=load("fine"))),
+        "single egocentric DP": ("baseline", ("policy",), lambda: CoarseExecutor(load("bundle"), seed=seed)),
+        "behaviour cloning": ("baseline", ("bc",), lambda: CoarseExecutor(load("bc"), seed=seed)),
+        "classical control": ("baseline", ("policy",),
+                              lambda: CoarseExecutor(load("bundle"), policy=KeyposePolicy(load("bundle")))),
+        "fine: none": ("fine", ("ensemble",), lambda: CoarseExecutor(load("bundle"), seed=seed,
+                                                                    policy=load("ensemble"))),
+        "fine: classical": ("fine", ("ensemble",), lambda: CoarseExecutor(
+            load("bundle"), seed=seed, policy=load("ensemble"), fine=ProportionalFine())),
     }
     if config.ablations:
-        state_only = Bundle.load(out / "baselines" / "state-only")
-        wide = FineController(fine.model, fine.config, radius=UNCONSTRAINED)
         systems.update({
-            "w/o point cloud": ("ablation", lambda: CoarseExecutor(state_only, seed=seed, fine=fine)),
-            "w/o bagging": ("ablation", lambda: CoarseExecutor(bundle, seed=seed, fine=fine)),
-            "w/o keyframes": ("ablation", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble, fine=fine,
-                                                                 keyframes=False)),
-            "w/o action-space constraint": ("ablation", lambda: CoarseExecutor(bundle, seed=seed, policy=ensemble,
-                                                                               fine=wide)),
+            "w/o point cloud": ("ablation", ("state-only", "fine"),
+                                lambda: CoarseExecutor(load("state-only"), seed=seed, fine=load("fine"))),
+            "w/o bagging": ("ablation", ("fine",),
+                            lambda: CoarseExecutor(load("bundle"), seed=seed, fine=load("fine"))),
+            "w/o keyframes": ("ablation", ("fine",), lambda: CoarseExecutor(
+                load("bundle"), seed=seed, policy=load("ensemble"), fine=load("fine"), keyframes=False)),
+            "w/o action-space constraint": ("ablation", ("fine",), lambda: CoarseExecutor(
+                load("bundle"), seed=seed, policy=load("ensemble"), fine=load("wide"))),
         })
     return systems
 
 
 def _evaluate_system(out: str, config: RunConfig, name: str, progress: bool) -> None:
-    """Evaluate one system over the protocol's trials into ``results/<name>.json``; in a worker
-    process of its own, or in the run's."""
+    """Evaluate one system over the protocol's trials into ``results/<name>.json``."""
     import torch
 
     from egoshot.evaluation import evaluate
     from egoshot.sim import make
 
-    torch.set_num_threads(1)  # one trial's small batches: one thread each, a process per core
-    group, factory = _systems(Path(out), config)[name]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one trial's small batches: one thread is faster
+    group, _, factory = _systems(Path(out), config)[name]
     env = make(config.task, robot="panda")
     summary = evaluate(env, factory(), config.trials, EVAL_SEED + 1000 * config.seed, progress=progress,
                        variants=list(env.task.variants))
     env.close()
+    torch.set_num_threads(threads)
     path = Path(out) / "results" / f"{_slug(name)}.json"
     path.parent.mkdir(exist_ok=True)
     with atomic_path(path) as tmp:

@@ -95,6 +95,13 @@ class Bundle:
                    facing=facing, coarse_dt=coarse_dt, keyposes=keyposes, meta=meta)
 
 
+def bundle_policy_config(encoder: str = "dp3", proliferation: ProliferationConfig | None = None,
+                         policy_config: DiffusionConfig | None = None) -> DiffusionConfig:
+    """The configuration ``train_bundle`` gives its policy (known before training it)."""
+    n_points = (proliferation or ProliferationConfig()).n_points
+    return replace(policy_config or DiffusionConfig(), encoder=encoder, n_points=n_points)
+
+
 def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", seed: int = 0,
                  resume: bool = False, force: bool = False, encoder: str = "dp3",
                  proliferation: ProliferationConfig | None = None, train_config: TrainConfig | None = None,
@@ -123,8 +130,7 @@ def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", 
         shutil.rmtree(out)
     check_writable_folder(out)
     torch.manual_seed(seed)
-    policy = POLICY_KINDS[policy_kind](replace(policy_config or DiffusionConfig(), encoder=encoder,
-                                              n_points=prolif.n_points))
+    policy = POLICY_KINDS[policy_kind](bundle_policy_config(encoder, prolif, policy_config))
     data = WindowDataset(episodes, policy.config.n_obs_steps, policy.config.horizon)
     policy.fit_normalizers(data.points.reshape(-1, 3), data.state, data.action)
     log = train(policy, data, train_config, out, resume=resume, progress=progress)

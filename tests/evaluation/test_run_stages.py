@@ -1,0 +1,45 @@
+"""``egoshot run``'s stages: side by side, each after what it needs, resumed where a run stopped."""
+
+import json
+
+import pytest
+
+from egoshot.errors import UserError
+from egoshot.evaluation.run import RunConfig, _plan, _systems, run
+
+
+@pytest.mark.parametrize("ablations", [True, False])
+def test_plan_runs_each_stage_after_what_it_needs(tmp_path, ablations):
+    config = RunConfig(ablations=ablations)
+    plan = _plan(tmp_path, config)
+    order = list(plan)
+    for stage, needs in plan.items():
+        for need in needs:  # so one job, running the plan in its order, has what each stage needs
+            assert order.index(need) < order.index(stage), (stage, need)
+    assert {f"eval {name}" for name in _systems(tmp_path, config)} <= set(plan)
+    assert ("state-only" in plan) == ablations
+    # The full system's chain, the longest, is taken first; the baselines fill the other core.
+    assert order.index("eval egoshot") < order.index("bc")
+
+
+def test_a_run_resumes_only_what_is_missing(tmp_path, monkeypatch):
+    monkeypatch.setenv("EGOSHOT_CACHE", str(tmp_path / "cache"))  # the smoke members, apart from real ones
+    config = RunConfig(task="scale-grape", preset="smoke", trials=1, fine_steps=200, jobs=2)
+    out = tmp_path / "run"
+    first = run(config, out, progress=False)
+    stages = set(_plan(out, config))
+    assert stages <= set(first["seconds"])  # every stage ran, each in a process of its own
+    assert (out / "report.md").is_file() and (out / "rollout.mp4").stat().st_size > 1000
+    assert set(first["ablations"]) == {n for n, (g, _, _) in _systems(out, config).items() if g == "ablation"}
+
+    (out / "results" / "behaviour-cloning.json").unlink()
+    again = run(config, out, progress=False)
+    assert set(again["seconds"]) & stages == {"eval behaviour cloning"}
+    assert again["baselines"]["behaviour cloning"]["episodes"] == 1
+
+    # A stage that fails stops the run with its name, and keeps what is done for the next try.
+    (out / "results" / "behaviour-cloning.json").unlink()
+    (out / "baselines" / "bc" / "bundle.json").write_text("{not json")
+    with pytest.raises(UserError, match="stage 'eval behaviour cloning' failed"):
+        run(config, out, progress=False)
+    assert json.loads((out / "results" / "egoshot.json").read_text())["episodes"] == 1
