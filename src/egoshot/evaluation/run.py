@@ -140,7 +140,11 @@ def _member_configs(config: RunConfig) -> dict:
     from egoshot.ensemble.build import member_configs
     from egoshot.policies.bundle import bundle_policy_config
 
-    return member_configs(bundle_policy_config(), config.preset, demos_per_kind=2 if config.preset == "smoke" else 20)
+    return member_configs(bundle_policy_config(), config.preset, demos_per_kind=_demos_per_kind(config))
+
+
+def _demos_per_kind(config: RunConfig) -> int:
+    return 2 if config.preset == "smoke" else 20  # smoke: checks that the flow runs, learns nothing
 
 
 def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float]:
@@ -235,10 +239,9 @@ def _do(out: str, config: RunConfig, stage: str, progress: bool) -> None:
         from egoshot.ensemble.build import build_ensemble
         from egoshot.ensemble.morphology import MorphologyConfig
 
-        smoke = config.preset == "smoke"
         build_ensemble(Bundle.load(out / "bundle"), out / "bundle", progress=progress, preset=config.preset,
-                       demos_per_kind=2 if smoke else 20,
-                       morphology=MorphologyConfig(steps=20) if smoke else MorphologyConfig())
+                       demos_per_kind=_demos_per_kind(config),
+                       morphology=MorphologyConfig(steps=20) if config.preset == "smoke" else MorphologyConfig())
     elif stage == "fine":
         from egoshot.control.executor import CoarseExecutor
         from egoshot.ensemble.build import load_ensemble
