@@ -154,6 +154,8 @@ def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float
     process in the plan's order.  Returns the seconds each took."""
     import multiprocessing
     import multiprocessing.connection
+    import signal
+    import sys
 
     plan = _plan(out, config)
     todo = [s for s in plan if not _done(out, config, s)]
@@ -174,6 +176,9 @@ def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float
     running: dict[str, tuple] = {}
     bar = tqdm(total=len(todo), desc="stages", unit="stage", disable=None if progress else True)
     say = bar.write if progress else (lambda _: None)
+    # A kill (SIGTERM) unwinds as Ctrl-C does, through the ``finally`` that stops the running stages:
+    # else they would go on, orphaned, and write into ``out``.
+    terminate = signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     try:
         while todo or running:
             ready = [s for s in todo if all(n not in todo and n not in running for n in plan[s])]
@@ -196,9 +201,10 @@ def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float
                 bar.update()
                 say(f"[{time.strftime('%H:%M:%S')}] {stage}: done in {times[stage]:.0f} s")
     finally:
-        for process, _ in running.values():  # on a failure or Ctrl-C: the others stop too
+        for process, _ in running.values():  # on a failure, Ctrl-C or a kill: the others stop too
             process.terminate()
             process.join()
+        signal.signal(signal.SIGTERM, terminate)
         bar.close()
     return times
 
