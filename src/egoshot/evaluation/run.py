@@ -21,6 +21,7 @@ trains.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import time
@@ -121,18 +122,14 @@ def _plan(out: Path, config: RunConfig) -> dict[str, tuple[str, ...]]:
 def _done(out: Path, config: RunConfig, stage: str) -> bool:
     """Whether ``stage``'s output is in ``out`` (each stage writes its output atomically, last)."""
     if stage.startswith("pretrained "):
-        return (_pretrained_folder(config, stage.split(" ", 1)[1]) / "policy" / "config.json").is_file()
+        from egoshot.policies.pretrained import is_cached
+
+        return is_cached(_member_configs(config)[stage.split(" ", 1)[1]])
     if stage.startswith("eval "):
         return (out / "results" / f"{_slug(stage[5:])}.json").is_file()
     return (out / {"policy": "bundle/bundle.json", "ensemble": "bundle/ensemble/ensemble.json",
                    "fine": "bundle/fine/fine.json", "bc": "baselines/bc/bundle.json",
                    "state-only": "baselines/state-only/bundle.json"}[stage]).is_file()
-
-
-def _pretrained_folder(config: RunConfig, group: str) -> Path:
-    from egoshot.policies.pretrained import pretrained_folder
-
-    return pretrained_folder(_member_configs(config)[group])
 
 
 def _member_configs(config: RunConfig) -> dict:
@@ -225,8 +222,6 @@ def _stage_process(out: str, config: RunConfig, stage: str) -> None:
 
 def _do(out: str, config: RunConfig, stage: str, progress: bool) -> None:
     """Run one stage of the plan into ``out``; a training resumes from its checkpoint."""
-    import torch
-
     from egoshot.policies.bundle import Bundle, train_bundle
 
     out = Path(out)
@@ -254,19 +249,30 @@ def _do(out: str, config: RunConfig, stage: str, progress: bool) -> None:
         from egoshot.refine.fine import FineConfig, train_fine
         from egoshot.sim import make
 
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)  # SAC's small networks: one thread is faster here
-        bundle = Bundle.load(out / "bundle")
-        coarse = CoarseExecutor(bundle, seed=config.seed, policy=load_ensemble(bundle, out / "bundle"))
-        env = make(config.task, robot="panda")
-        fine = train_fine(env, coarse, FineConfig(steps=config.fine_steps, seed=config.seed), progress=progress)
-        env.close()
+        with _one_thread():  # SAC's small networks: one thread is faster here
+            bundle = Bundle.load(out / "bundle")
+            coarse = CoarseExecutor(bundle, seed=config.seed, policy=load_ensemble(bundle, out / "bundle"))
+            env = make(config.task, robot="panda")
+            fine = train_fine(env, coarse, FineConfig(steps=config.fine_steps, seed=config.seed), progress=progress)
+            env.close()
         fine.save(out / "bundle" / "fine", overwrite=True)
-        torch.set_num_threads(threads)
     elif stage.startswith("eval "):
         _evaluate_system(str(out), config, stage[5:], progress)
     else:
         raise ValueError(f"no stage {stage!r}")
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """torch on one thread inside, as many as before after (a run with one job trains on all cores)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _slug(name: str) -> str:
@@ -324,19 +330,15 @@ def _systems(out: Path, config: RunConfig) -> dict:
 
 def _evaluate_system(out: str, config: RunConfig, name: str, progress: bool) -> None:
     """Evaluate one system over the protocol's trials into ``results/<name>.json``."""
-    import torch
-
     from egoshot.evaluation import evaluate
     from egoshot.sim import make
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # one trial's small batches: one thread is faster
     group, _, factory = _systems(Path(out), config)[name]
-    env = make(config.task, robot="panda")
-    summary = evaluate(env, factory(), config.trials, EVAL_SEED + 1000 * config.seed, progress=progress,
-                       variants=list(env.task.variants))
-    env.close()
-    torch.set_num_threads(threads)
+    with _one_thread():  # one trial's small batches: one thread is faster
+        env = make(config.task, robot="panda")
+        summary = evaluate(env, factory(), config.trials, EVAL_SEED + 1000 * config.seed, progress=progress,
+                           variants=list(env.task.variants))
+        env.close()
     path = Path(out) / "results" / f"{_slug(name)}.json"
     path.parent.mkdir(exist_ok=True)
     with atomic_path(path) as tmp:

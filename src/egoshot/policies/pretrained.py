@@ -61,13 +61,18 @@ def pretrained_folder(config: PretrainConfig, cache: Path | None = None) -> Path
     return (cache or cache_root()) / "pretrained" / config.key()
 
 
+def is_cached(config: PretrainConfig, cache: Path | None = None) -> bool:
+    """Whether the policy for ``config`` is trained and in the cache."""
+    return (pretrained_folder(config, cache) / "policy" / "config.json").is_file()
+
+
 def pretrained_policy(config: PretrainConfig = PretrainConfig(), cache: Path | None = None,
                       progress: bool = True) -> DiffusionPolicy:
     """The policy for ``config``: loaded from the cache, or generated, trained and cached."""
     from egoshot.data.pretraining import generate_pretraining
 
     folder = pretrained_folder(config, cache)
-    if (folder / "policy" / "config.json").is_file():
+    if is_cached(config, cache):
         return DiffusionPolicy.load(folder / "policy")
     folder.mkdir(parents=True, exist_ok=True)
     demos = generate_pretraining(folder / "data", config.demos_per_kind, seed=config.seed, kinds=list(config.kinds),
