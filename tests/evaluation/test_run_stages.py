@@ -37,6 +37,11 @@ def test_a_run_resumes_only_what_is_missing(tmp_path, monkeypatch):
     assert set(again["seconds"]) & stages == {"eval behaviour cloning"}
     assert again["baselines"]["behaviour cloning"]["episodes"] == 1
 
+    # A result the user broke is named, with what to do, instead of a traceback.
+    (out / "results" / "behaviour-cloning.json").write_text("{bad")
+    with pytest.raises(UserError, match="behaviour-cloning.json cannot be read.*delete it"):
+        run(config, out, progress=False)
+
     # A stage that fails stops the run with its name, and keeps what is done for the next try.
     (out / "results" / "behaviour-cloning.json").unlink()
     (out / "baselines" / "bc" / "bundle.json").write_text("{not json")

@@ -89,7 +89,7 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     times.update(_run_stages(out, config, progress))
 
     systems = _systems(out, config)
-    results = {name: json.loads((out / "results" / f"{_slug(name)}.json").read_text()) for name in systems}
+    results = {name: _read_result(out, name) for name in systems}
     _stage("writing the report", progress)
     env = make(config.task, robot="panda")
     video = _rollout_video(env, systems["egoshot"][2](), config, out / "rollout.mp4")
@@ -103,6 +103,14 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary))
     return summary
+
+
+def _read_result(out: Path, name: str) -> dict:
+    path = out / "results" / f"{_slug(name)}.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path} cannot be read ({e}): delete it and run again to evaluate '{name}' anew") from None
 
 
 def _plan(out: Path, config: RunConfig) -> dict[str, tuple[str, ...]]:
