@@ -3,7 +3,9 @@ with a morphology prototype, and the morphology encoder trained on all their obj
 
 Members: one policy per group of primitives (``PRETRAINED_GROUPS``, trained once and cached, see
 ``egoshot.policies.pretrained``) and the bundle's own.  A member's prototype is the normalised mean
-embedding of the objects it learnt from: the primitives' simple objects, or the demo's objects.
+embedding of the objects its policy saw: a pretrained member's demos' interactive objects (the
+distractors and pads standing by are in its scenes, but never its observation), or the demo's objects.
+The encoder learns from every object in the scenes.
 Saved inside the bundle as ``ensemble/`` (``ensemble.json``, ``morphology/``, ``members/<name>/``), so
 that a bundle carries everything it runs with.
 """
@@ -50,13 +52,14 @@ def build_ensemble(bundle, bundle_path: str | Path, cache: Path | None = None,
                    demos_per_kind: int = PretrainConfig.demos_per_kind) -> Ensemble:
     """Train (or load from the cache) the pretrained members (with the training ``preset``) and the
     morphology encoder, and save the ensemble into ``bundle_path/ensemble``."""
-    members, member_clouds = {}, {}
+    members, member_clouds, pool = {}, {}, []
     for name, config in member_configs(bundle.policy.config, preset, demos_per_kind, groups).items():
         members[name] = pretrained_policy(config, cache, progress)
-        member_clouds[name] = [c for d in sorted((pretrained_folder(config, cache) / "data").iterdir())
-                               for c in Demo.load(d).clouds.values()]
+        scenes = [Demo.load(d).clouds for d in sorted((pretrained_folder(config, cache) / "data").iterdir())]
+        member_clouds[name] = [clouds["object"] for clouds in scenes]  # a primitive's one reference object
+        pool += [c for clouds in scenes for c in clouds.values()]
     members[EGOCENTRIC], member_clouds[EGOCENTRIC] = bundle.policy, list(bundle.clouds.values())
-    pool = [c for clouds in member_clouds.values() for c in clouds]
+    pool += member_clouds[EGOCENTRIC]
     encoder, losses = train_morphology(pool, morphology, progress=progress)
     # A pretrained member: one prototype, of its many primitive objects; the egocentric one: one per object.
     groups_of = {n: [[c] for c in member_clouds[n]] if n == EGOCENTRIC else [member_clouds[n]] for n in members}
