@@ -13,10 +13,10 @@ directional vectors, are added weighted (the parallelogram rule); the rotation a
 command come from the highest-weighted member.  All members predict in one batched call (``PolicyBatch``).
 
 The robot state ends with the task's progress (gripper events done / the task's events), whose values
-mean different things to a member that learnt one primitive: pull-drawer's grab of the part, at 0.5,
-is a pick-place primitive's carry (its two events), a state in which that member never had its gripper
-open.  A ``primitive`` member sees the progress of the primitive the current phase is: 0 before its
-grasp, 0.5 holding, 1 after letting go.
+mean different things to a member that learnt one primitive and was not fine-tuned on the task:
+pull-drawer's grab of the part, at 0.5, is a pick-place primitive's carry (its two events), a state in
+which that member never had its gripper open.  A ``primitive`` member sees the progress of the
+primitive the current phase is: 0 before its grasp, 0.5 holding, 1 after letting go.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ resumes where it stopped; the training inside a stage resumes from its checkpoin
 1. ``recording/``  an egocentric RGB-D recording of a human hand doing the task (``synthesize``);
 2. ``demo/``       the object-relative demo extracted from it, with the simulated hand detector;
 3. ``bundle/``     the egocentric diffusion policy on the proliferated demo, its ensemble with the
-                   pretrained policies (``bundle/ensemble``) and its SAC fine controller (``bundle/fine``);
+                   pretrained policies fine-tuned on the same demo (``finetuned/``, then
+                   ``bundle/ensemble``) and its SAC fine controller (``bundle/fine``);
 4. ``baselines/``  a behaviour-cloning policy and a state-only policy on the same demo;
 5. ``results/``    every system evaluated with the paper's protocol -- 40 trials, the task's object
                    variants in turn (pull-drawer 4 x 10, open-box and pour-seasoning 2 x 20) -- on
@@ -118,8 +119,9 @@ def _plan(out: Path, config: RunConfig) -> dict[str, tuple[str, ...]]:
     the full system's chain first (the longest), the rest filling the other core."""
     from egoshot.ensemble.build import PRETRAINED_GROUPS
 
-    pretrained = tuple(f"pretrained {g}" for g in PRETRAINED_GROUPS)
-    plan = {"policy": (), **{p: () for p in pretrained}, "ensemble": ("policy", *pretrained),
+    finetuned = tuple(f"finetune {g}" for g in PRETRAINED_GROUPS)
+    plan = {"policy": (), **{f"pretrained {g}": () for g in PRETRAINED_GROUPS},
+            **{f"finetune {g}": (f"pretrained {g}",) for g in PRETRAINED_GROUPS}, "ensemble": ("policy", *finetuned),
             "fine": ("ensemble",), "eval egoshot": ("fine",), "bc": ()}
     if config.ablations:
         plan["state-only"] = ()
@@ -133,6 +135,8 @@ def _done(out: Path, config: RunConfig, stage: str) -> bool:
         from egoshot.policies.pretrained import is_cached
 
         return is_cached(_member_configs(config)[stage.split(" ", 1)[1]])
+    if stage.startswith("finetune "):
+        return (out / "finetuned" / stage.split(" ", 1)[1] / "policy" / "config.json").is_file()
     if stage.startswith("eval "):
         return (out / "results" / f"{_slug(stage[5:])}.json").is_file()
     return (out / {"policy": "bundle/bundle.json", "ensemble": "bundle/ensemble/ensemble.json",
@@ -244,13 +248,22 @@ def _do(out: str, config: RunConfig, stage: str, progress: bool) -> None:
         from egoshot.policies.pretrained import pretrained_policy
 
         pretrained_policy(_member_configs(config)[stage.split(" ", 1)[1]], progress=progress)
+    elif stage.startswith("finetune "):
+        from egoshot.data.demo import Demo
+        from egoshot.ensemble.build import finetune_member
+
+        group = stage.split(" ", 1)[1]
+        finetune_member(_member_configs(config)[group], Demo.load(out / "demo"), out / "finetuned" / group,
+                        preset=config.preset, seed=config.seed, progress=progress)
     elif stage == "ensemble":
-        from egoshot.ensemble.build import build_ensemble
+        from egoshot.ensemble.build import PRETRAINED_GROUPS, build_ensemble
         from egoshot.ensemble.morphology import MorphologyConfig
+        from egoshot.policies.diffusion.modeling import DiffusionPolicy
 
         build_ensemble(Bundle.load(out / "bundle"), out / "bundle", progress=progress, preset=config.preset,
                        demos_per_kind=_demos_per_kind(config),
-                       morphology=MorphologyConfig(steps=20) if config.preset == "smoke" else MorphologyConfig())
+                       morphology=MorphologyConfig(steps=20) if config.preset == "smoke" else MorphologyConfig(),
+                       finetuned={g: DiffusionPolicy.load(out / "finetuned" / g / "policy") for g in PRETRAINED_GROUPS})
     elif stage == "fine":
         from egoshot.control.executor import CoarseExecutor
         from egoshot.ensemble.build import load_ensemble

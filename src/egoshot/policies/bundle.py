@@ -122,8 +122,7 @@ def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", 
     demo = Demo.load(demo_path)  # before touching out: a wrong demo path must not cost the old bundle
     prolif = proliferation or ProliferationConfig(seed=seed)
     train_config = replace(train_config or PRESETS[preset], seed=seed)
-    phases = demo_phases(demo, prolif.dt, prolif.dwell)
-    episodes = proliferate(demo, prolif, progress=progress, phases=phases)
+    phases, episodes = demo_episodes(demo, prolif, progress)
     if out.exists() and not resume:
         if not out.is_dir():
             raise UserError(f"{out} is a file, not a bundle folder: choose another --out")
@@ -145,6 +144,12 @@ def train_bundle(demo_path: str | Path, out: str | Path, preset: str = "quick", 
     bundle.save(out)
     _plot_loss(log["loss"], out / "plots" / "loss.png")
     return bundle
+
+
+def demo_episodes(demo: Demo, proliferation: ProliferationConfig, progress: bool = True):
+    """The demo's phases and the robot episodes proliferated from it: what a bundle's policy learns."""
+    phases = demo_phases(demo, proliferation.dt, proliferation.dwell)
+    return phases, proliferate(demo, proliferation, progress=progress, phases=phases)
 
 
 def _plot_loss(loss: list, path: Path) -> None:
