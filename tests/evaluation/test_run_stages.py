@@ -31,6 +31,9 @@ def test_a_run_resumes_only_what_is_missing(tmp_path, monkeypatch):
     assert stages <= set(first["seconds"])  # every stage ran, each in a process of its own
     assert (out / "report.md").is_file() and (out / "rollout.mp4").stat().st_size > 1000
     assert set(first["ablations"]) == {n for n, (g, _, _) in _systems(out, config).items() if g == "ablation"}
+    # The pretrained members joined fine-tuned on the demo, so they are fed the task's progress.
+    ensemble = json.loads((out / "bundle" / "ensemble" / "ensemble.json").read_text())
+    assert ensemble["members"] == ["pick-place", "articulated", "egocentric"] and not any(ensemble["primitive"])
 
     (out / "results" / "behaviour-cloning.json").unlink()
     again = run(config, out, progress=False)

@@ -404,6 +404,13 @@ def _rollout_video(env, executor, config: RunConfig, path: Path) -> Path:
     return path
 
 
+def _noise(a: dict, b: dict) -> float:
+    """Two standard errors of the difference of two results' success rates (binomial trials): a smaller
+    difference may be the trials' luck."""
+    p, q = a["final_success_rate"], b["final_success_rate"]
+    return 2 * float(np.sqrt(p * (1 - p) / a["episodes"] + q * (1 - q) / b["episodes"]))
+
+
 def write_report(summary: dict, results: dict, systems: dict, config: RunConfig, out: Path) -> Path:
     """``report.md`` and ``plots/success.png``: the systems side by side, per subtask."""
     import matplotlib
@@ -432,6 +439,12 @@ def write_report(summary: dict, results: dict, systems: dict, config: RunConfig,
              "## Full system and baselines (as the paper's Table 1)", "", *table(group("system") + group("baseline")),
              "", ("The full system beats every baseline." if not beaten else
                   f"The full system does **not** beat: {', '.join(beaten)}."), ""]
+    if not beaten and group("baseline"):
+        closest = max(group("baseline"), key=lambda n: results[n]["final_success_rate"])
+        margin, noise = full - results[closest]["final_success_rate"], _noise(results["egoshot"], results[closest])
+        if margin <= noise:
+            lines[-1:] = [f"Its margin over {closest}, {margin:.2f}, is within the trials' noise (two standard "
+                          f"errors of the difference, {noise:.2f}).", ""]
     if group("fine"):
         lines += ["## Fine control (as the paper's Table 2): the ensemble's coarse actions refined by", "",
                   *table(group("fine") + ["egoshot"]), ""]
@@ -439,8 +452,10 @@ def write_report(summary: dict, results: dict, systems: dict, config: RunConfig,
         lines += ["## Ablations (as the paper's Table 3): the full system without one component", "",
                   *table(["egoshot"] + group("ablation")), ""]
         for n in group("ablation"):
-            delta = results[n]["final_success_rate"] - full
-            verdict = "helps" if delta < 0 else "does not help here (removing it does not lower success)"
+            delta, noise = results[n]["final_success_rate"] - full, _noise(results[n], results["egoshot"])
+            verdict = ("does not help here (removing it does not lower success)" if delta >= 0 else "helps"
+                       if -delta > noise else f"is not shown to help ({-delta:.2f} better with it, within the "
+                       f"trials' noise: two standard errors of the difference, {noise:.2f})")
             lines.append(f"- {n[4:]}: success {results[n]['final_success_rate']:.2f} without it vs {full:.2f} "
                          f"with it: it {verdict}.")
         lines.append("")
