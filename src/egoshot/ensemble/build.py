@@ -62,7 +62,7 @@ def finetune_member(config: PretrainConfig, demo: Demo, out: str | Path, preset:
     policy = pretrained_policy(config, cache, progress)
     _, episodes = demo_episodes(demo, ProliferationConfig(seed=seed), progress)
     data = WindowDataset(episodes, policy.config.n_obs_steps, policy.config.horizon)
-    policy.fit_normalizers(data.points.reshape(-1, 3), data.state, data.action)
+    policy.fit_normalizers(data.points.reshape(-1, 3), data.state, data.action)  # the demo's ranges
     steps = PRESETS[preset].steps
     train_config = replace(PRESETS[preset], steps=steps // 2, lr=FINETUNE_LR, warmup_steps=steps // 60, seed=seed)
     torch.manual_seed(seed)
