@@ -136,12 +136,17 @@ def _done(out: Path, config: RunConfig, stage: str) -> bool:
 
         return is_cached(_member_configs(config)[stage.split(" ", 1)[1]])
     if stage.startswith("finetune "):
-        return (out / "finetuned" / stage.split(" ", 1)[1] / "policy" / "config.json").is_file()
+        return (_finetuned(out, stage.split(" ", 1)[1]) / "policy" / "config.json").is_file()
     if stage.startswith("eval "):
         return (out / "results" / f"{_slug(stage[5:])}.json").is_file()
     return (out / {"policy": "bundle/bundle.json", "ensemble": "bundle/ensemble/ensemble.json",
                    "fine": "bundle/fine/fine.json", "bc": "baselines/bc/bundle.json",
                    "state-only": "baselines/state-only/bundle.json"}[stage]).is_file()
+
+
+def _finetuned(out: Path, group: str) -> Path:
+    """The pretrained member ``group`` fine-tuned on the demo (``finetune_member``'s folder)."""
+    return out / "finetuned" / group
 
 
 def _member_configs(config: RunConfig) -> dict:
@@ -205,7 +210,8 @@ def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float
                 del running[stage]
                 if process.exitcode != 0 or not _done(out, config, stage):
                     raise UserError(f"the run's stage '{stage}' failed (exit code {process.exitcode}; its message "
-                                    f"is above): run again to resume {out}")
+                                    f"is above): delete what it names as corrupt, if anything, then run again to "
+                                    f"resume {out}")
                 times[stage] = round(time.perf_counter() - t, 1)
                 bar.update()
                 say(f"[{time.strftime('%H:%M:%S')}] {stage}: done in {times[stage]:.0f} s")
@@ -253,7 +259,7 @@ def _do(out: str, config: RunConfig, stage: str, progress: bool) -> None:
         from egoshot.ensemble.build import finetune_member
 
         group = stage.split(" ", 1)[1]
-        finetune_member(_member_configs(config)[group], Demo.load(out / "demo"), out / "finetuned" / group,
+        finetune_member(_member_configs(config)[group], Demo.load(out / "demo"), _finetuned(out, group),
                         preset=config.preset, seed=config.seed, progress=progress)
     elif stage == "ensemble":
         from egoshot.ensemble.build import PRETRAINED_GROUPS, build_ensemble
@@ -263,7 +269,7 @@ def _do(out: str, config: RunConfig, stage: str, progress: bool) -> None:
         build_ensemble(Bundle.load(out / "bundle"), out / "bundle", progress=progress, preset=config.preset,
                        demos_per_kind=_demos_per_kind(config),
                        morphology=MorphologyConfig(steps=20) if config.preset == "smoke" else MorphologyConfig(),
-                       finetuned={g: DiffusionPolicy.load(out / "finetuned" / g / "policy") for g in PRETRAINED_GROUPS})
+                       finetuned={g: DiffusionPolicy.load(_finetuned(out, g) / "policy") for g in PRETRAINED_GROUPS})
     elif stage == "fine":
         from egoshot.control.executor import CoarseExecutor
         from egoshot.ensemble.build import load_ensemble
@@ -432,19 +438,20 @@ def write_report(summary: dict, results: dict, systems: dict, config: RunConfig,
     group = lambda g: [n for n in results if systems[n][0] == g]  # noqa: E731
     full = results["egoshot"]["final_success_rate"]
     beaten = [n for n in group("baseline") if results[n]["final_success_rate"] >= full]
+    verdict = (f"The full system does **not** beat: {', '.join(beaten)}." if beaten
+               else "The full system beats every baseline.")
+    closest = max(group("baseline"), key=lambda n: results[n]["final_success_rate"], default=None)
+    if closest and not beaten:
+        margin, noise = full - results[closest]["final_success_rate"], _noise(results["egoshot"], results[closest])
+        if margin <= noise:
+            verdict += (f"\nIts margin over {closest}, {margin:.2f}, is within the trials' noise (two standard "
+                        f"errors of the difference, {noise:.2f}).")
     lines = [f"# egoshot run: {config.task}", "",
              f"One synthetic egocentric demo (seed {config.seed}), preset {config.preset}; each system over "
              f"{config.trials} trials (the task's variants in turn) on seeds from "
              f"{EVAL_SEED + 1000 * config.seed}. Counts are trials that completed each subtask in order.", "",
              "## Full system and baselines (as the paper's Table 1)", "", *table(group("system") + group("baseline")),
-             "", ("The full system beats every baseline." if not beaten else
-                  f"The full system does **not** beat: {', '.join(beaten)}."), ""]
-    if not beaten and group("baseline"):
-        closest = max(group("baseline"), key=lambda n: results[n]["final_success_rate"])
-        margin, noise = full - results[closest]["final_success_rate"], _noise(results["egoshot"], results[closest])
-        if margin <= noise:
-            lines[-1:] = [f"Its margin over {closest}, {margin:.2f}, is within the trials' noise (two standard "
-                          f"errors of the difference, {noise:.2f}).", ""]
+             "", verdict, ""]
     if group("fine"):
         lines += ["## Fine control (as the paper's Table 2): the ensemble's coarse actions refined by", "",
                   *table(group("fine") + ["egoshot"]), ""]
