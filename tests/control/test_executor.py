@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from egoshot import geometry as geo
-from egoshot.control.executor import (KEY_NEAR, KEY_ON, PRE_GRASP, STALL_GAIN, STALL_STEPS, CoarseExecutor,
-                                      observe_objects)
+from egoshot.control.executor import (JOINT_MARGIN, KEY_NEAR, KEY_ON, PRE_GRASP, STALL_GAIN, STALL_STEPS,
+                                      CoarseExecutor, observe_objects)
 from egoshot.perception.registration import register_upright
 from egoshot.policies.bundle import Bundle
 from egoshot.policies.diffusion.configuration import DiffusionConfig
@@ -140,7 +140,8 @@ def _at_first_phase(demo):
     ex = CoarseExecutor(bundle)
     ex.T_world = {n: np.eye(4) for n in bundle.clouds}
     ex.clouds = {n: torch.from_numpy(c.astype(np.float32)) for n, c in bundle.clouds.items()}
-    ex.phase, ex.closed, ex.servo, ex.still, ex.gaps = 0, False, 0, 0, []
+    ex.env = SimpleNamespace(controller=None)  # a robot without an arm: any grasp is holdable
+    ex._first_phase()
     return bundle, ex
 
 
@@ -151,20 +152,24 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     key = ex._keypose()
     assert np.allclose(key[:3, 3], bundle.keyposes[0][:3, 3], atol=0.021) and abs(key[2, 1]) < 1e-9  # level jaws
     ee = {"T": key @ geo.make_T(p=[0.0, 0.0, -0.5 * KEY_NEAR])}  # within KEY_NEAR, not yet reached
-    ex.env = SimpleNamespace(ee_T=lambda: ee["T"])
+    ex.env = SimpleNamespace(ee_T=lambda: ee["T"], controller=None)
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]  # the policy asks to close
     assert ex._at_keyframe(np.eye(4)) and np.allclose(ex.target, key) and not ex.closed
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_ON])  # nearly there: not yet
     assert ex._at_keyframe(np.eye(4)) and not ex.closed
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 0.5 * KEY_ON])  # arrived
     assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
-    ex.phase, ex.closed, ex.servo, ex.still, ex.gaps = 0, False, 0, 0, []
+    ex._first_phase()
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
     ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_NEAR])  # too far: the request is not granted
     assert not ex._at_keyframe(np.eye(4)) and not ex.closed
-    # Asked from beside the object, low: the arm lines up over the pose first, then comes down onto it.
+    # Asked from beside the object, low: the arm backs out along the approach where it is, lines up
+    # over the pose, then comes down onto it.
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
     ee["T"] = key @ geo.make_T(p=[0.05, 0.0, 0.0])
+    assert ex._at_keyframe(np.eye(4)) and not ex.closed
+    assert np.allclose(ex.target[:3, 3], key[:3, 3] + 0.05 * key[:3, 0] - PRE_GRASP * key[:3, 2])
+    ee["T"] = ex.target.copy()
     assert ex._at_keyframe(np.eye(4)) and not ex.closed
     assert np.allclose(ex.target[:3, 3], key[:3, 3] - PRE_GRASP * key[:3, 2])
     ee["T"] = key @ geo.make_T(p=[0.003, 0.0, -PRE_GRASP])  # over it
@@ -180,7 +185,7 @@ def test_a_refused_event_drops_the_rest_of_the_plan(pick_and_place_demo):
     in its fingers and pushed the drawer shut)."""
     _, ex = _at_first_phase(pick_and_place_demo)
     ee = {"T": ex._keypose() @ geo.make_T(p=[0.0, 0.0, -2 * KEY_NEAR])}
-    ex.env = SimpleNamespace(ee_T=lambda: ee["T"])
+    ex.env = SimpleNamespace(ee_T=lambda: ee["T"], controller=None)
     ex.history, ex.still = deque(maxlen=2), 0
     ask = np.array([0.0, 0.0, -0.1, 0, 0, 0, 1.0])  # down, and close
     ex.queue = deque([ask, np.array([0.0, 0.0, 0.1, 0, 0, 0, 1.0]), np.array([0.0, 0.2, 0.0, 0, 0, 0, 1.0])])
@@ -199,7 +204,7 @@ def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_
     _, ex = _at_first_phase(pick_and_place_demo)
     key = ex._keypose()
     ee = {"T": key}
-    ex.env = SimpleNamespace(ee_T=lambda: ee["T"])
+    ex.env = SimpleNamespace(ee_T=lambda: ee["T"], controller=None)
     ex.queue = [np.zeros(7)]  # the policy keeps the gripper open: it does not ask
     for k in range(STALL_STEPS + 2):  # closing in, 2 STALL_GAIN a step
         ee["T"] = key @ geo.make_T(p=[0.0, 0.0, -0.9 * KEY_NEAR + 2 * STALL_GAIN * k])
@@ -211,13 +216,60 @@ def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_
     assert ex.gaps == []
 
 
+def test_a_close_the_arm_cannot_hold_is_turned_about_its_closing_axis(grape_env, pick_and_place_demo):
+    """A grasp pose tilted forward, far out, until the Panda's wrist is at its limit there (as open-box's
+    demo pinched its lid's fin) is turned about the jaws' closing axis until every joint is JOINT_MARGIN
+    from its limits: the fingertips and the closing axis stay where they were."""
+    _, ex = _at_first_phase(pick_and_place_demo)
+    ex.env = grape_env
+    ik = grape_env.controller.ik
+    q = grape_env.controller.joint_positions(grape_env.data)
+    for tilt in np.radians(np.arange(0, 60, 2)):  # top-down, tilted forward about the closing axis
+        key = geo.make_T(geo.axis_angle_to_matrix([0.0, -tilt, 0.0]) @ np.diag([1.0, -1.0, -1.0]), [0.42, 0.0, 0.1])
+        result = ik.solve(key, q)
+        if not result.success or ik.limit_margin(result.q) < 0.05:  # the IK stops a joint at its limit
+            break
+    else:
+        pytest.fail("no tilt puts a joint at its limit")
+    held = ex._holdable(key)
+    assert np.allclose(held[:3, 3], key[:3, 3]) and np.allclose(held[:3, 1], key[:3, 1])
+    assert geo.rotation_distance(held[:3, :3], key[:3, :3]) > np.radians(4)
+    assert ik.solve(held, q).success and ik.limit_margin(ik.solve(held, q).q) >= JOINT_MARGIN
+    assert np.allclose(ex._holdable(held), held)  # holdable as it is: kept
+
+
+def test_while_holding_the_policy_moves_the_taught_gripper(pick_and_place_demo):
+    """A close made at another pose than the taught one holds the object by that offset: the policy sees
+    the taught gripper (where the demo's was, holding it so) and the robot's target follows its moves by
+    the offset; an opening is where the taught gripper opens, carried by it too, and ends the offset."""
+    _, ex = _at_first_phase(pick_and_place_demo)
+    taught = ex.bundle.keyposes[0]
+    G = geo.make_T(geo.axis_angle_to_matrix([0.0, 0.3, 0.0]), [0.015, 0.0, 0.0])
+    ex.keyposes[0], ex.grasps[0] = taught @ G, G  # as ``_keypose`` leaves a close it moved
+    ex._event(True)
+    ee = taught @ G
+    ex.env = SimpleNamespace(ee_T=lambda: ee, controller=None)
+    _, state = ex._observe()
+    assert np.allclose(state[:3], taught[:3, 3]) and np.allclose(state[3:9], geo.rot6d_from_matrix(taught[:3, :3]))
+    ex.still, ex.keyframes = 0, False
+    ex.queue = deque([np.array([0.0, 0.0, 0.1, 0.0, 0.4, 0.0, 1.0])])  # up and turning, still holding
+    ex.history = deque(maxlen=2)
+    ex._next_target()
+    moved = geo.integrate_twist(taught, [0.0, 0.0, 0.1], [0.0, 0.4, 0.0], ex.bundle.coarse_dt)
+    assert np.allclose(ex.target, moved @ G)
+    assert np.allclose(ex._keypose(), ex.bundle.keyposes[1] @ G)
+    ex._event(False)
+    assert np.allclose(ex.grasp, np.eye(4))
+
+
 def test_nan_prediction_holds_the_arm(pick_and_place_demo):
     """A policy that predicts NaN makes the executor stay where it is, not raise or move."""
     bundle = _tiny_bundle(pick_and_place_demo)
     ex = CoarseExecutor(bundle)
     ex.policy.predict_action = lambda *a, **k: torch.full((1, 16, 7), float("nan"))
-    ex.closed, ex.phase, ex.queue, ex.nan_plans, ex.generator = False, 0, deque(), 0, None
-    ex.history = deque([(torch.zeros(64, 3), torch.zeros(11))], maxlen=2)
+    ex._first_phase()
+    ex.generator = None
+    ex.history.append((torch.zeros(64, 3), torch.zeros(11)))
     ex._plan()
     assert ex.nan_plans == 1 and len(ex.queue) == 1 and np.all(ex.queue[0] == 0)
 

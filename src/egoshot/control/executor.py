@@ -51,6 +51,11 @@ DWELL = 1  # coarse steps still after each gripper event, for the gripper to act
 # footprint (pull-drawer's cabinet: 7 of 50 scenes fitted 90 deg off, the handle 29 cm from the real one;
 # 0 of 50 within 45 deg, 1 within 60), and turns the policy never saw.
 FACING_WITHIN = np.radians(45)
+# A close the arm's joints cannot hold is turned about the closing axis, by the least of GRASP_TURNS,
+# until every joint is JOINT_MARGIN (rad) from its limits: open-box's demo pinched the lid's fin tilted
+# 30 deg forward, as the person's wrist was, where the Panda's joint 6 stops it.
+GRASP_TURNS = np.radians([0, -5, 5, -10, 10, -15, 15, -20, 20, -25, 25, -30, 30])
+JOINT_MARGIN = 0.2
 
 
 def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
@@ -111,25 +116,32 @@ class CoarseExecutor:
         self._locate(env)
         self.episodes = getattr(self, "episodes", -1) + 1
         self.generator = torch.Generator().manual_seed(self.seed + self.episodes)  # each episode its own noise
+        self.tick = 0
+        self._first_phase()
+        self.target = self.commanded = env.ee_T()
+        self.coarse_direction = np.zeros(3)  # this coarse step's move (world), for the fine reward
+        self.guard = ArmGuard(env.control_dt, self.limits)
+
+    def _first_phase(self) -> None:
+        """The plan at an episode's start: the first phase, the gripper open, nothing planned yet."""
         self.phase, self.closed = 0, False
         self.queue: deque = deque()
         self.history: deque = deque(maxlen=self.policy.config.n_obs_steps)
-        self.tick = 0
         self.servo = 0  # coarse steps spent going onto a keyframe's pose
         self.pre_steps = 0  # of them, lining up over it first (``_servo_target``)
         self.gaps: list[float] = []  # this phase's distance to its keyframe's pose, per coarse step
         self.still = 0  # coarse steps left to stay still while the gripper acts
         self.nan_plans = 0  # predictions refused for NaN
-        self.target = self.commanded = env.ee_T()
-        self.coarse_direction = np.zeros(3)  # this coarse step's move (world), for the fine reward
-        self.guard = ArmGuard(env.control_dt, self.limits)
+        self.keyposes: dict[int, np.ndarray] = {}  # phase -> its event's pose (reference frame), as it is used
+        self.grasps: dict[int, np.ndarray] = {}  # phase of a close -> the robot's grasp in the taught one's frame
+        self.grasp = np.eye(4)  # while holding, that of the close made (identity while open)
 
     @property
     def reference(self) -> str:
         return self.bundle.references[min(self.phase, len(self.bundle.references) - 1)]
 
     def _observe(self) -> tuple[torch.Tensor, np.ndarray]:
-        T_ref_ee = np.linalg.inv(self.T_world[self.reference]) @ self.env.ee_T()
+        T_ref_ee = np.linalg.inv(self.T_world[self.reference]) @ self.env.ee_T() @ np.linalg.inv(self.grasp)
         state = state_vector(T_ref_ee, self.closed, self.phase / max(1, self.bundle.n_events))
         return self.clouds[self.reference], state
 
@@ -169,8 +181,8 @@ class CoarseExecutor:
         if self.keyframes and self._at_keyframe(T_ref):
             return
         a = self.queue.popleft()
-        T_ref_ee = np.linalg.inv(T_ref) @ self.env.ee_T()
-        self.target = T_ref @ geo.integrate_twist(T_ref_ee, a[:3], a[3:6], self.bundle.coarse_dt)
+        T_ref_ee = np.linalg.inv(T_ref) @ self.env.ee_T() @ np.linalg.inv(self.grasp)
+        self.target = T_ref @ geo.integrate_twist(T_ref_ee, a[:3], a[3:6], self.bundle.coarse_dt) @ self.grasp
         if bool(a[6] > 0.5) != self.closed:
             if not self.keyframes:
                 self._event(not self.closed)
@@ -206,28 +218,66 @@ class CoarseExecutor:
         """Where the arm goes on its way onto a keyframe's pose: the pose itself, except on the way to
         a close from off its approach line (the gripper's z through it), where it goes first to
         PRE_GRASP back along that line: open fingers coming in from the side, low, sweep the object
-        away (pull-drawer's wheels); from above they come down around it."""
+        away (pull-drawer's wheels); from above they come down around it.  From nearer than that along
+        the line, it first backs out to that depth where it is: fingertips 4 cm over the table moving
+        across to the pre-grasp pose knocked open-box's part over."""
         offset = self.env.ee_T()[:3, 3] - key[:3, 3]
-        lateral = np.linalg.norm(offset - (offset @ key[:3, 2]) * key[:3, 2])
+        depth = offset @ key[:3, 2]  # along the approach: -PRE_GRASP at the pre-grasp pose
+        lateral = np.linalg.norm(offset - depth * key[:3, 2])
         if self.closed or lateral < KEY_REACHED or self.pre_steps >= SERVO_STEPS:
             return key
         self.pre_steps += 1
         pre = key.copy()
         pre[:3, 3] -= PRE_GRASP * key[:3, 2]
+        if depth > KEY_REACHED - PRE_GRASP:
+            pre[:3, 3] += offset - depth * key[:3, 2]
         return pre
 
     def _keypose(self) -> np.ndarray:
         """The event's pose in the reference frame; a close where a parallel gripper closes, on the
         observed cloud: on a portable object ``robot_grasp``'s, as proliferation trained it, on a fixed
-        one ``fixed_grasp``'s (within KEY_NEAR the servo goes there, so the policy need not learn it)."""
-        key = self.bundle.keyposes[self.phase]
-        if self.closed:
-            return key.copy()
-        cloud = self.clouds[self.reference].numpy()
-        return fixed_grasp(robot_grasp(key, cloud), cloud)
+        one ``fixed_grasp``'s (within KEY_NEAR the servo goes there, so the policy need not learn it),
+        either turned where the arm could not hold it (``_holdable``); an opening where the grasp made
+        takes the taught gripper's pose."""
+        if self.phase not in self.keyposes:
+            key = self.bundle.keyposes[self.phase].copy()
+            if self.closed:
+                key = key @ self.grasp
+            else:
+                cloud = self.clouds[self.reference].numpy()
+                taught = robot_grasp(key, cloud)
+                key = self._holdable(fixed_grasp(taught, cloud))
+                self.grasps[self.phase] = np.linalg.inv(taught) @ key
+            self.keyposes[self.phase] = key
+        return self.keyposes[self.phase].copy()
+
+    def _holdable(self, key: np.ndarray) -> np.ndarray:
+        """A close's pose turned about its closing axis (the gripper's y, through the fingertips), the
+        jaws still on the same line, by the least turn that leaves the arm's joints JOINT_MARGIN from
+        their limits there (or the most margin, where none does); a robot without an arm takes any."""
+        ik = getattr(self.env.controller, "ik", None)
+        if ik is None:
+            return key
+        T_ref = self.T_world[self.reference]
+        q = self.env.controller.joint_positions(self.env.data)
+        best, best_margin = key, -np.inf
+        for turn in GRASP_TURNS:
+            turned = key.copy()
+            turned[:3, :3] = key[:3, :3] @ geo.axis_angle_to_matrix([0.0, turn, 0.0])
+            result = ik.solve(T_ref @ turned, q)
+            margin = ik.limit_margin(result.q) if result.success else -np.inf
+            if margin >= JOINT_MARGIN:
+                return turned
+            if margin > best_margin:
+                best, best_margin = turned, margin
+        return best
 
     def _event(self, closed: bool) -> None:
-        """The gripper acts: the next phase, with its own reference frame, so plan afresh."""
+        """The gripper acts: the next phase, with its own reference frame, so plan afresh.  A close on
+        another pose than the taught one (``_keypose``) holds the object otherwise, by ``self.grasp``;
+        while it does, the policy sees and moves the taught gripper, and the robot's follows it by that
+        offset, so what it holds moves as the demo's did."""
+        self.grasp = self.grasps.get(self.phase, np.eye(4)) if closed else np.eye(4)
         self.closed, self.phase = closed, self.phase + 1
         self.queue.clear()
         self.gaps = []

@@ -222,6 +222,11 @@ class PandaIK:
         rot_err = geo.rotation_distance(T[:3, :3], T_target[:3, :3])
         return IKResult(q, pos_err, rot_err, pos_err < 1e-3 and rot_err < 1e-2, it)
 
+    @staticmethod
+    def limit_margin(q: np.ndarray) -> float:
+        """How far (rad) the joint nearest its limit is from it."""
+        return float(np.min(np.minimum(q - PANDA_Q_MIN, PANDA_Q_MAX - q)))
+
 
 class ParallelJaw:
     """The Franka-Hand-like gripper: two coupled fingers on one servo; g = 1 closes them."""
