@@ -36,7 +36,29 @@ def test_ik_reports_unreachable_targets():
     env.reset(seed=0)
     for p in ([1.3, 0.0, 0.3], [0.0, 0.0, 1.4], [0.2, 0.95, 0.1]):
         res = env.controller.ik.solve(top_down(p))
-        assert not res.success and res.pos_error > 0.1
+        assert not res.success and res.pos_error > 0.05
+
+
+@pytest.mark.parametrize("joint", [3, 5])
+def test_ik_at_a_joint_limit_moves_the_other_joints(joint):
+    """A target 0.3 rad past a joint's limit (from a posture near it): the joint stops at the limit and
+    the others make up what they can, so the hand comes near the target's position instead of
+    drifting off (clipping the joint after a step left the others moving as if it had gone on)."""
+    from egoshot.sim.robot import PANDA_Q_HOME
+
+    env = make("scale-grape", robot="panda")
+    env.reset(seed=0)
+    ik = env.controller.ik
+    q = PANDA_Q_HOME.copy()
+    q[joint] = ik.q_max[joint] - 0.05
+    beyond = q.copy()
+    beyond[joint] = ik.q_max[joint] + 0.3
+    target = ik.fk(beyond)
+    start = np.linalg.norm(target[:3, 3] - ik.fk(q)[:3, 3])
+    for _ in range(30):
+        q, _ = ik.step(q, target, max_dq=0.1)
+    assert np.all(q <= ik.q_max) and np.all(q >= ik.q_min)
+    assert np.linalg.norm(target[:3, 3] - ik.fk(q)[:3, 3]) < 0.3 * start
 
 
 @pytest.mark.parametrize("robot", ["panda", "gripper"])

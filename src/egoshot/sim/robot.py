@@ -36,6 +36,10 @@ PANDA_TORQUE_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 PANDA_LINK_MASS = (4.97, 0.65, 3.23, 3.59, 1.23, 1.67, 0.74)  # franka_description inertial values
 # A comfortable posture with the hand pointing down over the table; the IK null space pulls toward it.
 PANDA_Q_HOME = np.array([0.0, -0.4, 0.0, -2.4, 0.0, 2.0, np.pi / 4])
+# m per rad: how the IK weighs a rotation error against a position error, where it cannot cancel both
+# (a joint at its limit): the fingers stay on what they hold, turned a little off, rather than
+# turned right and centimetres away.  Where both can be met it barely matters.
+ROTATION_WEIGHT = 0.2
 
 HAND_TCP_OFFSET = 0.1034  # flange to fingertip centre, Franka Hand
 FINGER_MAX = 0.04  # each finger travels 4 cm: an 8 cm maximum opening
@@ -197,13 +201,23 @@ class PandaIK:
         jp = np.zeros((3, self.model.nv))
         jr = np.zeros((3, self.model.nv))
         mujoco.mj_jacSite(self.model, self.data, jp, jr, self.site)
-        J = np.vstack([jp, jr])[:, self.dofadr]
-        JJt = J @ J.T + (self.damping ** 2) * np.eye(6)
-        J_pinv = J.T @ np.linalg.solve(JJt, np.eye(6))
-        dq = J_pinv @ err
-        # Exact null-space projector: a damped one would leak the posture pull into the ee pose.
-        null = np.eye(7) - np.linalg.pinv(J, rcond=1e-3) @ J
-        dq += null @ (self.posture_gain * (PANDA_Q_HOME - q))
+        weight = np.r_[np.ones(3), np.full(3, ROTATION_WEIGHT)]
+        J, werr = np.vstack([jp, jr])[:, self.dofadr] * weight[:, None], err * weight
+        posture = self.posture_gain * (PANDA_Q_HOME - q)
+        # A joint the step would take past its limit goes to the limit and no farther, and the others
+        # solve for the rest (clipping alone left them moving as if it had gone on: open-box's wrist,
+        # at its limit, took the fingers 9 cm off the lid's tab while the target stayed on it).
+        dq, free = np.zeros(7), np.ones(7, bool)
+        for _ in range(7):
+            Jf = J[:, free]
+            dq[free] = Jf.T @ np.linalg.solve(Jf @ Jf.T + (self.damping ** 2) * np.eye(6), werr - J[:, ~free] @ dq[~free])
+            # Exact null-space projector: a damped one would leak the posture pull into the ee pose.
+            dq[free] += (np.eye(int(free.sum())) - np.linalg.pinv(Jf, rcond=1e-3) @ Jf) @ posture[free]
+            over = free & ((q + dq < self.q_min) | (q + dq > self.q_max))
+            if not over.any():
+                break
+            dq[over] = np.clip(q + dq, self.q_min, self.q_max)[over] - q[over]
+            free &= ~over
         scale = np.max(np.abs(dq)) / max_dq
         if scale > 1.0:
             dq /= scale
