@@ -219,8 +219,9 @@ class CoarseExecutor:
         a close from off its approach line (the gripper's z through it), where it goes first to
         PRE_GRASP back along that line: open fingers coming in from the side, low, sweep the object
         away (pull-drawer's wheels); from above they come down around it.  From nearer than that along
-        the line, it first backs out to that depth where it is: fingertips 4 cm over the table moving
-        across to the pre-grasp pose knocked open-box's part over."""
+        the line, its first step backs out to that depth where it is: fingertips 4 cm over the table
+        moving across to the pre-grasp pose knocked open-box's part over.  (Once only: a target kept
+        where the arm is follows it wherever it drifts.)"""
         offset = self.env.ee_T()[:3, 3] - key[:3, 3]
         depth = offset @ key[:3, 2]  # along the approach: -PRE_GRASP at the pre-grasp pose
         lateral = np.linalg.norm(offset - depth * key[:3, 2])
@@ -229,7 +230,7 @@ class CoarseExecutor:
         self.pre_steps += 1
         pre = key.copy()
         pre[:3, 3] -= PRE_GRASP * key[:3, 2]
-        if depth > KEY_REACHED - PRE_GRASP:
+        if self.pre_steps == 1 and depth > KEY_REACHED - PRE_GRASP:
             pre[:3, 3] += offset - depth * key[:3, 2]
         return pre
 
