@@ -15,7 +15,9 @@ of the event's pose in the reference frame, when the policy asks for the event o
 in on it (or within KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON; to a close,
 down its approach line) and the gripper closes or opens there.  Asked farther away, the event is
 refused, and the rest of the plan, which presupposes it, is dropped.  With ``keyframes=False`` (the
-ablation) the policy's own gripper command decides.
+ablation) the policy's own gripper command decides.  A close goes where a parallel gripper can close
+and the arm can hold (``_keypose``), which may not be the demo's pose; the robot then holds the object
+by that offset, and until it opens the policy sees and moves the taught gripper, the robot's following.
 """
 
 from __future__ import annotations

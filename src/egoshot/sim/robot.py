@@ -210,7 +210,8 @@ class PandaIK:
         dq, free = np.zeros(7), np.ones(7, bool)
         for _ in range(7):
             Jf = J[:, free]
-            dq[free] = Jf.T @ np.linalg.solve(Jf @ Jf.T + (self.damping ** 2) * np.eye(6), werr - J[:, ~free] @ dq[~free])
+            rest = werr - J[:, ~free] @ dq[~free]  # what the joints held at their limits leave undone
+            dq[free] = Jf.T @ np.linalg.solve(Jf @ Jf.T + (self.damping ** 2) * np.eye(6), rest)
             # Exact null-space projector: a damped one would leak the posture pull into the ee pose.
             dq[free] += (np.eye(int(free.sum())) - np.linalg.pinv(Jf, rcond=1e-3) @ Jf) @ posture[free]
             over = free & ((q + dq < self.q_min) | (q + dq > self.q_max))
