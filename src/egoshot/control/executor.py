@@ -142,9 +142,12 @@ class CoarseExecutor:
     def reference(self) -> str:
         return self.bundle.references[min(self.phase, len(self.bundle.references) - 1)]
 
+    def _taught_pose(self) -> np.ndarray:
+        """The taught gripper's pose in the reference frame: the robot's, less the grasp it holds by."""
+        return np.linalg.inv(self.T_world[self.reference]) @ self.env.ee_T() @ np.linalg.inv(self.grasp)
+
     def _observe(self) -> tuple[torch.Tensor, np.ndarray]:
-        T_ref_ee = np.linalg.inv(self.T_world[self.reference]) @ self.env.ee_T() @ np.linalg.inv(self.grasp)
-        state = state_vector(T_ref_ee, self.closed, self.phase / max(1, self.bundle.n_events))
+        state = state_vector(self._taught_pose(), self.closed, self.phase / max(1, self.bundle.n_events))
         return self.clouds[self.reference], state
 
     def _plan(self) -> None:
@@ -183,8 +186,8 @@ class CoarseExecutor:
         if self.keyframes and self._at_keyframe(T_ref):
             return
         a = self.queue.popleft()
-        T_ref_ee = np.linalg.inv(T_ref) @ self.env.ee_T() @ np.linalg.inv(self.grasp)
-        self.target = T_ref @ geo.integrate_twist(T_ref_ee, a[:3], a[3:6], self.bundle.coarse_dt) @ self.grasp
+        moved = geo.integrate_twist(self._taught_pose(), a[:3], a[3:6], self.bundle.coarse_dt)
+        self.target = T_ref @ moved @ self.grasp
         if bool(a[6] > 0.5) != self.closed:
             if not self.keyframes:
                 self._event(not self.closed)
