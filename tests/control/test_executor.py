@@ -9,7 +9,7 @@ import torch
 
 from egoshot import geometry as geo
 from egoshot.control.executor import (JOINT_MARGIN, KEY_NEAR, KEY_ON, PRE_GRASP, STALL_GAIN, STALL_STEPS,
-                                      CoarseExecutor, observe_objects)
+                                      CoarseExecutor, _floor, observe_objects)
 from egoshot.perception.registration import register_upright
 from egoshot.policies.bundle import Bundle
 from egoshot.policies.diffusion.configuration import DiffusionConfig
@@ -51,6 +51,24 @@ def test_register_upright_keeps_to_turns_that_face_the_robot():
     assert facing_robot(register_upright(model, observed, facing, np.zeros(3), np.radians(90)).T_world_obj) <= 90
 
 
+def _container(radius, height, n=900, seed=0):
+    """A standing cup's wall (no top) with a flat tab handle on its -x side: surface points, origin on the table."""
+    rng = np.random.default_rng(seed)
+    a, z = rng.uniform(-np.pi, np.pi, n), rng.uniform(0, height, n)
+    wall = np.column_stack([radius * np.cos(a), radius * np.sin(a), z])
+    tab = rng.uniform([-radius - 0.03, -0.004, 0.3 * height], [-radius, 0.004, height + 0.01], (n // 3, 3))
+    return np.concatenate([wall, tab])
+
+
+def test_register_upright_keeps_an_object_on_the_table_it_stands_on():
+    """A tall narrow container's model fitted to a short wide one (another variant): ICP slides the model
+    down onto the other's rim; told the table's height under it, the fit stands on the table."""
+    model, observed = _container(0.022, 0.12), _container(0.03, 0.08, seed=1) + [0.5, -0.1, 0.0]
+    assert register_upright(model, observed).T_world_obj[2, 3] < -0.01
+    fit = register_upright(model, observed, floor=0.0).T_world_obj
+    assert fit[2, 3] == 0.0 and np.allclose(fit[:3, 2], [0.0, 0.0, 1.0])
+
+
 def test_small_object_faces_the_robot():
     """A grape-sized object shows no usable turn: its demo 'facing' direction is turned toward the robot."""
     model = _box_surface((0.02, 0.02, 0.02), n=5)
@@ -70,12 +88,14 @@ def grape_env():
 
 def test_robot_cameras_find_the_objects(grape_env):
     """observe_objects (depth + segmentation of the front and side cameras) gives one cluster per object,
-    each centred within 3 cm of the object (the truth is read here only to check)."""
-    clusters = observe_objects(grape_env)
+    each centred within 3 cm of the object, and the table they stand on (world z 0) to within 2 mm (the
+    truth is read here only to check)."""
+    clusters, plane = observe_objects(grape_env)
     truth = grape_env.object_poses()
     assert len(clusters) == 2
     for c in clusters:
         assert min(np.linalg.norm(c.mean(axis=0)[:2] - T[:2, 3]) for T in truth.values()) < 0.03
+        assert abs(_floor(plane, c)) < 0.002
 
 
 def _tiny_bundle(pick_and_place_demo) -> Bundle:

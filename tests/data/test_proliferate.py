@@ -232,6 +232,31 @@ def test_the_robot_grasp_straddles_the_objects_middle_along_the_jaws():
     assert abs(grasp[0, 3]) < 0.003 and abs(grasp[1, 3]) < 0.002
 
 
+def test_the_robot_grasp_holds_a_handle_by_the_handle():
+    """A shaker (a 2.2 cm round wall, 12 cm tall) with a flat 8 mm tab standing out 3 cm on its -x side,
+    pinched from above on the tab, seen 9 mm to its side and tilted 15 deg: the jaws close level across
+    the tab, the pads wholly on it, where the hand held it -- not across the round wall, which turns in
+    the pads.  A wider, shorter jar with the same pinch (its tab 3 cm farther out, under the pinch's
+    height): the pose slides out onto its tab and down, fingertips 3 cm under the tab's top."""
+    from egoshot.data.proliferate import FINGER_HALF_WIDTH, HANDLE_DEPTH, robot_grasp
+
+    def container(radius, height, n=900):
+        rng = np.random.default_rng(0)
+        a, z = rng.uniform(-np.pi, np.pi, n), rng.uniform(0, height, n)
+        tab = rng.uniform([-radius - 0.03, -0.004, 0.3 * height], [-radius, 0.004, height + 0.01], (n // 3, 3))
+        return np.concatenate([np.column_stack([radius * np.cos(a), radius * np.sin(a), z]), tab])
+
+    down = np.diag([1.0, -1.0, -1.0]) @ geo.axis_angle_to_matrix([0.0, np.radians(15), 0.0])  # tilted about y
+    key = geo.make_T(down, [-0.037, 0.009, 0.092])
+    grasp = robot_grasp(key, container(0.022, 0.12))
+    assert -0.052 + FINGER_HALF_WIDTH - 0.003 <= grasp[0, 3] <= -0.022 - FINGER_HALF_WIDTH + 0.003  # on the tab
+    assert abs(grasp[1, 3]) < 0.002 and abs(grasp[2, 1]) < 1e-9  # centred across it, level
+    assert np.isclose(grasp[2, 3], 0.092)
+    grasp = robot_grasp(key, container(0.03, 0.08))
+    assert -0.06 + FINGER_HALF_WIDTH - 0.003 <= grasp[0, 3] <= -0.03 - FINGER_HALF_WIDTH + 0.003
+    assert abs(grasp[1, 3]) < 0.002 and np.isclose(grasp[2, 3], 0.09 - HANDLE_DEPTH, atol=0.002)
+
+
 def test_a_close_on_a_fixed_object_slides_onto_the_fin_it_pinches():
     """A case: a 20 cm lid and, at its front edge, a fin 4 cm long and 1.6 cm thick.  A pinch seen 1.5 cm
     behind the fin's middle and 1.2 cm to its side puts the pads on the lid behind it, and would close

@@ -60,8 +60,9 @@ GRASP_TURNS = np.radians([0, -5, 5, -10, 10, -15, 15, -20, 20, -25, 25, -30, 30]
 JOINT_MARGIN = 0.2
 
 
-def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
-    """World-frame clusters of what the cameras' segmentation marks as objects, on the fitted table."""
+def observe_objects(env, cameras=CAMERAS) -> tuple[list[np.ndarray], Plane]:
+    """World-frame clusters of what the cameras' segmentation marks as objects, on the fitted table
+    (world frame too)."""
     masked, plane = [], None
     for cam in cameras:
         f = env.render_camera(cam)
@@ -75,7 +76,14 @@ def observe_objects(env, cameras=CAMERAS) -> list[np.ndarray]:
         masked.append(pts @ R.T + t)
     if plane is None:
         raise UserError("the robot's cameras see no table plane: cannot locate the objects")
-    return cluster_objects(np.concatenate(masked), plane)
+    return cluster_objects(np.concatenate(masked), plane), plane
+
+
+def _floor(plane: Plane, points: np.ndarray) -> float:
+    """The table's height (world z) under the middle of ``points``."""
+    x, y = points[:, :2].mean(axis=0)
+    n = plane.normal
+    return float(-(plane.offset + n[0] * x + n[1] * y) / n[2])
 
 
 class CoarseExecutor:
@@ -90,7 +98,7 @@ class CoarseExecutor:
 
     # -- perception ----------------------------------------------------------------------------
     def _locate(self, env) -> None:
-        clusters = observe_objects(env)
+        clusters, plane = observe_objects(env)
         if not clusters:
             raise UserError("the robot's cameras see no object on the table")
         self.T_world, self.clouds = {}, {}
@@ -100,10 +108,12 @@ class CoarseExecutor:
             model = self.bundle.clouds[name]
             # Proliferation placed the first phase's object showing the robot the side the hand came from.
             within = FACING_WITHIN if name == self.bundle.references[0] else None
-            best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base, within), c)
+            best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base, within,
+                                          _floor(plane, clusters[c])), c)
                         for c in free if _similar_size(model, clusters[c])), key=lambda rc: rc[0].score, default=None)
             if best is None:
-                best = max(((register_upright(model, clusters[c]), c) for c in free), key=lambda rc: rc[0].score)
+                best = max(((register_upright(model, clusters[c], floor=_floor(plane, clusters[c])), c) for c in free),
+                           key=lambda rc: rc[0].score)
             reg, c = best
             if len(free) > 1:
                 free.remove(c)

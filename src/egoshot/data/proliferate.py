@@ -38,6 +38,9 @@ TIP_BELOW, TABLE_GAP = 0.007, 0.003  # m: where fingertips closing from above go
 FINGER_HALF_WIDTH = 0.01  # m: the pads' half width (sim/robot.py): points this near the jaws' plane lie between them
 PAD_LENGTH, JAW_OPENING = 0.045, 0.08  # m: the pads' length back from the fingertips, the jaws' widest opening
 FIXED_REACH = 0.03  # m: how far along the pads' width a close on a fixed object may slide onto what it pinches
+HANDLE_WIDTH = 0.3  # a part under this fraction of a portable object's width across the jaws is a handle
+HANDLE_DEPTH = 0.03  # m: fingertips closing on a handle from above go at least this far under its top
+PAD_EDGE = 0.005  # m: a part whose points come this near both edges of the pads' width fills them (sampled clouds)
 # s either side of a gripper event: the frames whose mean rotation is the event's keypose's.  A pinch's
 # closing axis comes from two fingertips a centimetre or two apart, so it turns by tens of degrees from
 # one frame to the next where they are pinched or half hidden (pull-drawer's tab, reappearing after 17
@@ -284,32 +287,39 @@ def _interpolate_poses(t: np.ndarray, T: np.ndarray, times: np.ndarray) -> np.nd
 def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     """The pose a parallel gripper closes at, for a hand's grasp pose ``key`` on a free-standing portable
     object (``cloud`` in the same frame, z up from the table); the demo's pose is a few mm off (the
-    hand is seen, not measured), and a hand is not a gripper.  The pads must cover the object's middle,
-    or the pinch squeezes it out instead of lifting it: from above, the fingertips (the ee point) go
-    ``TIP_BELOW`` under the middle (never closer than ``TABLE_GAP`` to the table); from the side, the
-    pose is raised to at least the middle.  A hand's pinch may roll, but jaws closing on a standing
-    object must close level: the closing axis (y) is put in the table plane, the approach kept.  And
-    the jaws must straddle the object: along the closing axis the pose goes to the middle of the
-    object's points between the fingers (a pinch seen 1 cm off a grape's middle puts one finger on its
-    top, which rolls it away); along the fingers' width, on an object long along them the hand's
-    place is kept (a tube held by its end) as far as the pads still rest wholly on it, and a compact
-    one is gripped across its middle (a wheel pinched 1 cm off it sits at a pad's edge, and slides
-    out as the wrist turns).  Other grasps are the hand's."""
+    hand is seen, not measured), and a hand is not a gripper.  A hand's pinch may roll, but jaws
+    closing on a standing object must close level: the closing axis (y) is put in the table plane, the
+    approach kept.  A handle near the hand's place (``_handle``: pour-seasoning's tab) is gripped, the
+    jaws centred across it, from above at least HANDLE_DEPTH under its top: across the container's
+    middle the pads met a round wall, which turned in them by 20-60 deg as it was carried.  Otherwise
+    the pads must cover the object's middle, or the pinch squeezes it out instead of lifting it: from
+    above, the fingertips (the ee point) go ``TIP_BELOW`` under the middle (never closer than
+    ``TABLE_GAP`` to the table); from the side, the pose is raised to at least the middle.  And the
+    jaws must straddle the object: along the closing axis the pose goes to the middle of the object's
+    points between the fingers (a pinch seen 1 cm off a grape's middle puts one finger on its top,
+    which rolls it away); along the fingers' width, on an object long along them the hand's place is
+    kept (a tube held by its end) as far as the pads still rest wholly on it, and a compact one is
+    gripped across its middle (a wheel pinched 1 cm off it sits at a pad's edge, and slides out as the
+    wrist turns).  Other grasps are the hand's."""
     if np.ptp(cloud[:, :2], axis=0).max() >= PORTABLE_SIZE:
         return key
     key = key.copy()
-    middle = 0.5 * cloud[:, 2].max()
-    if key[2, 2] < -np.cos(np.radians(45)):  # approaching from above
-        key[2, 3] = max(middle - TIP_BELOW, TABLE_GAP)
-    else:
-        key[2, 3] = max(key[2, 3], middle)
     y = key[:3, 1] - key[2, 1] * np.array([0.0, 0.0, 1.0])
     if np.linalg.norm(y) > 1e-6:
         y /= np.linalg.norm(y)
         z = key[:3, 2] - (key[:3, 2] @ y) * y
         z /= np.linalg.norm(z)
         key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
-    local = (cloud - key[:3, 3]) @ key[:3, :3]  # the object's points in the gripper's frame
+    from_above = key[2, 2] < -np.cos(np.radians(45))
+    handle = _handle(cloud, key) if from_above else None
+    if handle is not None:
+        return handle
+    middle = 0.5 * cloud[:, 2].max()
+    if from_above:
+        key[2, 3] = max(middle - TIP_BELOW, TABLE_GAP)
+    else:
+        key[2, 3] = max(key[2, 3], middle)
+    local = (cloud - key[:3, 3]) @ key[:3, :3]
     (x_lo, y_lo), (x_hi, y_hi) = np.percentile(local[:, :2], [2, 98], axis=0)  # a stray point is no edge
     if x_hi - x_lo > 2 * (y_hi - y_lo):  # long along the pads: the hand's place, the pads wholly on it
         dx = float(np.clip(0.0, x_lo + FINGER_HALF_WIDTH, max(x_lo, x_hi - FINGER_HALF_WIDTH)))
@@ -319,6 +329,33 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     dy = 0.5 * (between[:, 1].min() + between[:, 1].max()) if len(between) else 0.0
     key[:2, 3] += (dx * key[:3, 0] + dy * key[:3, 1])[:2]  # across the object, at the height set above
     return key
+
+
+def _handle(cloud: np.ndarray, key: np.ndarray) -> np.ndarray | None:
+    """A handle near a pinch from above (``key``, its jaws level, on an object's points ``cloud``): a
+    part that sticks up or out of the object, thinner across the jaws than HANDLE_WIDTH of the object
+    is, with the pads wholly on it (its points reach both edges of the pads' width), within FIXED_REACH
+    of the pinch along the pads' width.  The pinch moved onto it, the jaws centred across it and the
+    fingertips at least HANDLE_DEPTH under its top; None where there is none.  Seen from above, so in
+    the table plane: a pinch tilted 15 deg would cut a tall handle's points aslant.  (A disc's rim is
+    thin too, but only over a sliver narrower than the pads.)"""
+    y = key[:3, 1]
+    x = np.cross(y, [0.0, 0.0, 1.0])
+    x *= np.sign(x @ key[:3, 0])  # the pads' width, level, on the gripper's x side
+    local = np.column_stack([(cloud - key[:3, 3]) @ x, (cloud - key[:3, 3]) @ y])
+    width = np.subtract(*np.percentile(local[:, 1], [98, 2]))  # a stray point is no edge
+    jaws = np.abs(local[:, 1]) < JAW_OPENING / 2
+    for dx in sorted(np.arange(-FIXED_REACH, FIXED_REACH + 1e-9, 0.002), key=abs):
+        pads = jaws & (np.abs(local[:, 0] - dx) < FINGER_HALF_WIDTH)
+        part = local[pads]
+        if (len(part) >= 5 and np.ptp(part[:, 1]) < HANDLE_WIDTH * width
+                and part[:, 0].min() < dx - FINGER_HALF_WIDTH + PAD_EDGE
+                and part[:, 0].max() > dx + FINGER_HALF_WIDTH - PAD_EDGE):
+            out = key.copy()
+            out[:3, 3] += dx * x + 0.5 * (part[:, 1].min() + part[:, 1].max()) * y
+            out[2, 3] = max(min(key[2, 3], cloud[pads, 2].max() - HANDLE_DEPTH), cloud[pads, 2].min() + TABLE_GAP)
+            return out
+    return None
 
 
 def fixed_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:

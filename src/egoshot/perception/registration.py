@@ -43,11 +43,15 @@ def _score(a: np.ndarray, b: np.ndarray, tree_b: cKDTree, tree_a: cKDTree) -> fl
 
 
 def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray | None = None,
-                     toward: np.ndarray | None = None, within: float | None = None) -> Registration:
+                     toward: np.ndarray | None = None, within: float | None = None,
+                     floor: float | None = None) -> Registration:
     """T_world_obj placing ``model`` (P, 3; its own frame, z up, origin on the table) on ``observed``
     (Q, 3; world frame, z up).  ``facing``: a unit (x, y) direction in the model frame; ``toward``: a
     world point it should face when turns tie, and, with ``within`` (rad), one it is known to face
-    to within that: turns facing further away are not considered (unless no turn is left)."""
+    to within that: turns facing further away are not considered (unless no turn is left).  ``floor``:
+    the table's height under the object, where known; the object stands on it, so every fit is put
+    back onto it (ICP slides a model onto another variant's rims and walls: pour-seasoning's shaker
+    fitted to the jar 2-3 cm down, pull-drawer's wheel to the block 1.6 cm up)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -61,13 +65,15 @@ def register_upright(model: np.ndarray, observed: np.ndarray, facing: np.ndarray
         src, dst, model_pts, obs_pts, tree_obs = clouds
         T = _upright(np.array(reg.registration_icp(src, dst, dist, T, reg.TransformationEstimationPointToPoint(),
                                                    crit).transformation))
+        if floor is not None:
+            T[2, 3] = floor
         moved = geo.transform_points(T, model_pts)
         return _score(moved, obs_pts, tree_obs, cKDTree(moved)), T
 
     coarse, fine = thinned(COARSE_VOXEL), thinned(FINE_VOXEL)
     model_pts, obs_pts = fine[2], fine[3]
     obs_centre = obs_pts.mean(axis=0)
-    table_z = np.percentile(obs_pts[:, 2], 1) - np.percentile(model_pts[:, 2], 1)
+    table_z = np.percentile(obs_pts[:, 2], 1) - np.percentile(model_pts[:, 2], 1) if floor is None else floor
     candidates = []
     for yaw in np.arange(YAW_STEPS) * 2 * np.pi / YAW_STEPS:
         R = geo.axis_angle_to_matrix([0.0, 0.0, yaw])
