@@ -17,7 +17,10 @@ No contact priorities, no slide joints, no welds.
 
 Per-task solver settings (set in ``build`` on ``spec.option``; the scene default is elliptic cones
 with impratio 10): pyramidal friction cones, impratio 1 (the MuJoCo default), Newton
-solver with MuJoCo's default iterations (100) and tolerance (1e-8), no noslip.  A pile of 32 free
+solver with MuJoCo's default iterations (100) and tolerance (1e-8), and NOSLIP_ITERATIONS of the
+noslip post-process: pyramidal cones at impratio 1 let a grip creep, and the container turned in the
+pads under its own weight while poured, by up to 58 deg, until it fell out (a learnt policy's trial:
+11 deg with them; the expert 30 of 30 either way, 69 -> 57 control steps/s).  A pile of 32 free
 frictional grains is much more expensive with elliptic cones: measured with the Panda expert on
 the same seeds, 36 control steps/s (elliptic, impratio 10), 57 (elliptic, impratio 1), 105-123
 (pyramidal, depending on the load of the shared 2-core machine).  The grains are added top layer
@@ -79,6 +82,7 @@ LIP_ABOVE_PLATE = 0.09  # height of the pouring lip above the plate
 CONTAINER_COLOR = [0.85, 0.35, 0.15, 1]
 PLATE_COLOR = [0.93, 0.93, 0.9, 1]
 GRAIN_COLOR = [0.25, 0.2, 0.15, 1]
+NOSLIP_ITERATIONS = 3
 
 
 def _grain_layout(inner_r: float) -> np.ndarray:
@@ -126,6 +130,7 @@ class PourSeasoning(Task):
         # impratio back to the MuJoCo default.  Newton solver, default iterations and tolerance.
         spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
         spec.option.impratio = 1.0
+        spec.option.noslip_iterations = NOSLIP_ITERATIONS  # a grip that holds, not creeps
         box, cyl, sph = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_SPHERE
         c = spec.worldbody.add_body(name="container", pos=[0.5, -0.1, 0.0])
         c.add_freejoint(name="container_free")
