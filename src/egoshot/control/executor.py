@@ -82,8 +82,7 @@ def observe_objects(env, cameras=CAMERAS) -> tuple[list[np.ndarray], Plane]:
 def _floor(plane: Plane, points: np.ndarray) -> float:
     """The table's height (world z) under the middle of ``points``."""
     x, y = points[:, :2].mean(axis=0)
-    n = plane.normal
-    return float(-(plane.offset + n[0] * x + n[1] * y) / n[2])
+    return float(-plane.height(np.array([x, y, 0.0])) / plane.normal[2])
 
 
 class CoarseExecutor:
@@ -103,16 +102,16 @@ class CoarseExecutor:
             raise UserError("the robot's cameras see no object on the table")
         self.T_world, self.clouds = {}, {}
         base = np.zeros(3)
+        floors = [_floor(plane, c) for c in clusters]
         free = list(range(len(clusters)))
         for name in self.bundle.references_by_size():
             model = self.bundle.clouds[name]
             # Proliferation placed the first phase's object showing the robot the side the hand came from.
             within = FACING_WITHIN if name == self.bundle.references[0] else None
-            best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base, within,
-                                          _floor(plane, clusters[c])), c)
+            best = max(((register_upright(model, clusters[c], self.bundle.facing.get(name), base, within, floors[c]), c)
                         for c in free if _similar_size(model, clusters[c])), key=lambda rc: rc[0].score, default=None)
             if best is None:
-                best = max(((register_upright(model, clusters[c], floor=_floor(plane, clusters[c])), c) for c in free),
+                best = max(((register_upright(model, clusters[c], floor=floors[c]), c) for c in free),
                            key=lambda rc: rc[0].score)
             reg, c = best
             if len(free) > 1:
