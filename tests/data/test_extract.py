@@ -202,8 +202,8 @@ def test_the_drawn_hand_region_is_the_bones_dilated_to_within_a_pixel():
 
 
 def test_a_grasp_is_turned_and_placed_as_its_last_frames_at_the_object():
-    """The fingertips' pose in one frame can be far off; the object carried from that frame keeps it.
-    A grasp frame 100 deg off the medoid of the gripper's last rotations at the object (4 frames within
+    """The hand's pose (its palm's) in one frame can be far off; the object carried from that frame keeps
+    it.  A grasp frame 100 deg off the medoid of the palm's last rotations at the object (4 frames within
     a few deg of each other) takes the medoid's; one 10 deg off keeps its own.  Its place is the median
     of the pinch's last 3 frames at the object: a pinch 2 cm off its neighbours moves it by none of that.
     With no frames at the object before it, a grasp is the frame's own."""
@@ -229,6 +229,43 @@ def test_a_grasp_is_turned_and_placed_as_its_last_frames_at_the_object():
     assert np.allclose(T_obj_grip[:3, :3], near[:3, :3]) and np.allclose(T_obj_grip[:3, 3], [0.0, 0.0, 0.035])
     tracking.at_object[0].clear()
     assert np.allclose(np.linalg.inv(tracking._grasp(0, 14, T_cam_obj @ take)), take)
+
+
+def test_a_held_objects_grip_is_one_pose_and_other_objects_poses_are_smoothed():
+    """While the hand holds the interactive object, the gripper in its frame is one pose, the mean of the
+    hold's (fingers do not slide on what they hold); before and after it, as it was.  Another object's
+    pose in its frame is smoothed (the carried object's follows the hand's lift of each frame): a still
+    pair 20 cm apart, seen with 20 deg and 1 cm of noise a frame on the interactive object's pose (4 cm
+    and more on the other's place in its frame), comes within 5 deg and 2 cm; frames without a pose keep
+    none."""
+    from egoshot import geometry as geo
+    from egoshot.data.extract import ExtractConfig, _rigid_holds, _smooth_relative
+
+    rng = np.random.default_rng(3)
+    frames = np.arange(0, 120)
+    R_grip = geo.axis_angle_to_matrix([np.pi, 0.0, 0.4])
+    noisy = np.stack([geo.make_T(R_grip @ geo.axis_angle_to_matrix(rng.normal(0, 0.2, 3)),
+                                 [0.0, 0.0, 0.05] + rng.normal(0, 0.01, 3)) for _ in frames])
+    events = [{"frame": 40, "event": "close", "object": "cup"}, {"frame": 90, "event": "open", "object": "cup"},
+              {"frame": 100, "event": "close", "object": "plate"}]
+    held = _rigid_holds(noisy, frames, events, "cup")
+    hold = (frames >= 40) & (frames < 90)
+    assert np.allclose(held[hold], held[40]) and np.array_equal(held[~hold], noisy[~hold])
+    assert geo.rotation_distance(held[40][:3, :3], R_grip) < np.radians(8)  # a frame's own: 20 deg off
+    assert np.linalg.norm(held[40][:3, 3] - [0.0, 0.0, 0.05]) < 0.003
+
+    T_true = geo.make_T(geo.axis_angle_to_matrix([0.0, 0.0, 1.0]), [0.2, -0.1, 0.0])
+    # The noise of the interactive object's own pose (the hand's lift, when it is carried): it turns the
+    # other about the interactive object, 20 cm away.
+    seen = np.stack([geo.make_T(geo.axis_angle_to_matrix(rng.normal(0, 0.2, 3)), rng.normal(0, 0.01, 3)) @ T_true
+                     for _ in frames])
+    seen[:5] = np.nan  # not yet tracked
+    smooth = _smooth_relative(seen, [40, 90], ExtractConfig())
+    assert np.isnan(smooth[:5]).all()
+    error = lambda T: np.median([geo.rotation_distance(R, T_true[:3, :3]) for R in T[5:, :3, :3]])  # noqa: E731
+    assert np.degrees(error(seen)) > 15 and np.degrees(error(smooth)) < 5
+    assert np.median(np.linalg.norm(smooth[5:, :3, 3] - T_true[:3, 3], axis=1)) < 0.02
+    assert np.median(np.linalg.norm(seen[5:, :3, 3] - T_true[:3, 3], axis=1)) > 0.04
 
 
 def test_an_object_the_hand_comes_back_holding_is_measured_again_before_the_grasp():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from egoshot import geometry as geo
-from egoshot.motion.gripper import gripper_from_hand
+from egoshot.motion.gripper import gripper_from_hand, palm_from_hand
 from egoshot.perception.lifting import lift_keypoints
 from egoshot.recording import Recording
 
@@ -62,6 +62,32 @@ def test_gripper_pose_sits_on_the_fingertips_of_the_synthetic_hand():
     assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9) and np.linalg.det(T[:3, :3]) > 0
     # Its approach agrees with the hand's own ee frame (the pinch frame the demos are driven by).
     assert geo.rotation_distance(T[:3, :3], env.ee_T()[:3, :3]) < np.deg2rad(35)
+
+
+def test_the_palm_frame_moves_with_the_hand_and_not_with_its_fingers():
+    """``palm_from_hand``: a rotation frame at the wrist that turns and moves as the whole hand does, and
+    stays put when the thumb and index close (what a held object's carry must not follow)."""
+    from egoshot.sim import make
+
+    env = make("scale-grape", robot="hand")
+    env.reset(seed=0)
+    import mujoco
+
+    kps = []
+    for closure in (0.0, 1.0):
+        env.controller.effector.reset(env.data, closure)
+        mujoco.mj_forward(env.model, env.data)
+        kps.append(np.array([env.data.site(f"hand_kp{i}").xpos for i in range(21)]))
+    open_, closed = kps
+    P = palm_from_hand(open_)
+    assert np.allclose(P[:3, :3].T @ P[:3, :3], np.eye(3), atol=1e-9) and np.linalg.det(P[:3, :3]) > 0
+    assert np.allclose(P[:3, 3], open_[0])
+    T = geo.make_T(geo.axis_angle_to_matrix([0.4, -1.1, 2.0]), [0.1, -0.3, 0.7])
+    assert np.allclose(palm_from_hand(geo.transform_points(T, open_)), T @ P, atol=1e-9)
+    G_open, G_closed = gripper_from_hand(open_)[0], gripper_from_hand(closed)[0]
+    assert np.linalg.norm(G_open[:3, 3] - G_closed[:3, 3]) > 0.01  # the fingertips moved ...
+    assert geo.rotation_distance(palm_from_hand(closed)[:3, :3], P[:3, :3]) < np.radians(1)  # ... the palm not
+    assert np.allclose(palm_from_hand(closed)[:3, 3], P[:3, 3], atol=1e-6)
 
 
 def _hand_behind_a_forearm(hidden: int):

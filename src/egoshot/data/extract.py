@@ -32,13 +32,14 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from egoshot import __version__
 from egoshot import geometry as geo
 from egoshot.data.demo import Demo
 from egoshot.errors import UserError
 from egoshot.io import atomic_folder
-from egoshot.motion.gripper import INDEX_TIP, THUMB_TIP, gripper_from_hand
+from egoshot.motion.gripper import INDEX_TIP, THUMB_TIP, gripper_from_hand, palm_from_hand
 from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, closed_status, gripper_events,
                                       interaction_segments, interaction_signals)
 from egoshot.motion.trajectory import directional_actions, smooth_poses, smooth_series
@@ -66,10 +67,12 @@ TAKEN_SHARE, TAKEN_WITHIN = 0.6, 60  # an object this much seen through within 2
 # 6-8 cm off it, may still take it; open-box-1-calm's hand, hidden 400 frames, does)
 AWAY = 0.10  # m
 STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
-STEADY_FRAMES, GRASP_OUTLIER = 5, np.radians(30)  # a grasp's rotation is judged against the gripper's last
-# 5 frames at the object (their rotations 8-16 deg apart in a synthetic pour)
+STEADY_FRAMES, GRASP_OUTLIER = 5, np.radians(30)  # a grasp's rotation is judged against the hand's last
+# 5 frames at the object (the gripper's rotations 8-16 deg apart in a synthetic pour)
 GRASP_FRAMES = 3  # a grasp's place is the median of the pinch's last 3 frames at the object: one frame's can
 # be 2 cm off (in a synthetic pour, 1.7 cm in height, its neighbours 0.5), and more frames lag the arrival
+HOLD_OUTLIER = np.radians(45)  # a held object's grip is the mean of its hold's fingertip rotations this near
+# their medoid (one frame's can be 100 deg off)
 GRIPPED_PART = 0.04  # m: the model this near the fingertips is what they hold of a fixed object
 SCALE_BAND = (0.65, 1.25)  # a lifted hand projecting outside this share of its detected size (against the
 # take's median: the detector's metric shape is an average hand, not this one) was put on the wrong surface:
@@ -377,34 +380,35 @@ class _Tracking:
     def __init__(self, trackers: list[ObjectTracker], odometry: SceneOdometry, plane: Plane):
         self.trackers, self.odometry, self.plane = trackers, odometry, plane  # plane: first camera's frame
         self.T_ref_obj = [tr.T.copy() for tr in trackers]  # in the first camera's frame
-        self.held: list[np.ndarray | None] = [None] * len(trackers)  # T_gripper_obj while held
+        self.held: list[np.ndarray | None] = [None] * len(trackers)  # T_hold_obj while held
         self.released = [False] * len(trackers)  # put down, not yet re-measured
         self.apart = [0] * len(trackers)  # frames in a row the fingertips are seen away from each object
         self.grasp_width: list[list[float]] = [[] for _ in trackers]  # pinch widths since each was gripped
         self.reached: list[tuple[int, int, np.ndarray] | None] = [None] * len(trackers)
-        # (first frame, last frame, T_gripper_obj) of the last stay of the pinch at each portable
+        # (first frame, last frame, T_hold_obj) of the last stay of the pinch at each portable
         # object: if it is then taken away unseen, the hand took it; its fingers closed on arrival
         self.away = [0] * len(trackers)  # samples in a row the hand is seen AWAY from each since that stay,
         # kept at 2 once it is: then it did not take it, however long it was hidden after
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
-        self.at_object = [deque(maxlen=STEADY_FRAMES) for _ in trackers]  # (frame, T_obj_gripper) of the
-        # last frames with the pinch at each portable object, for the grasp's rotation
+        self.at_object = [deque(maxlen=STEADY_FRAMES) for _ in trackers]  # (frame, T_obj_hold) of the
+        # last frames with the pinch at each portable object, for the grasp
 
-    def _take(self, k: int, T_gripper_obj: np.ndarray) -> None:
-        """Object k moves with the hand from now on, and where it stood is no longer static scene."""
-        self.held[k] = T_gripper_obj
+    def _take(self, k: int, T_hold_obj: np.ndarray) -> None:
+        """Object k moves with the hand (its hold: the pinch, turned as the palm) from now on, and where
+        it stood is no longer static scene."""
+        self.held[k] = T_hold_obj
         self.at_object[k].clear()
         self.odometry.forget(self.T_ref_obj[k][:3, 3], self.trackers[k].radius + CARRIED_MARGIN)
 
-    def _pinch_seen(self, k: int, i: int, gap: float, T_grip: np.ndarray) -> None:
+    def _pinch_seen(self, k: int, i: int, gap: float, T_hold: np.ndarray) -> None:
         """The pinch seen in frame i ``gap`` from portable object k's surface: at it (REACH: a stay there,
         maybe a grasp), or AWAY from it -- in two samples in a row, as one glimpse of a hand mostly hidden
         can be far off."""
         if gap < REACH:
             staying = self.reached[k] is not None and i - self.reached[k][1] <= STAY_GAP
-            self.at_object[k].append((i, np.linalg.inv(self.trackers[k].T) @ T_grip))
-            self.reached[k] = (self.reached[k][0] if staying else i, i, self._grasp(k, i, T_grip))
+            self.at_object[k].append((i, np.linalg.inv(self.trackers[k].T) @ T_hold))
+            self.reached[k] = (self.reached[k][0] if staying else i, i, self._grasp(k, i, T_hold))
             self.away[k] = 0
         elif self.away[k] < 2:
             self.away[k] = self.away[k] + 1 if gap > AWAY else 0
@@ -415,22 +419,23 @@ class _Tracking:
         return self.held[k] is None and self.reached[k] is not None and (
             i - self.reached[k][1] <= TAKEN_WITHIN or self.away[k] < 2)
 
-    def _grasp(self, k: int, i: int, T_grip: np.ndarray) -> np.ndarray:
-        """T_gripper_obj of a grasp of object k in frame i: the gripper as the pinch is, unless its rotation
-        is an outlier among its last frames at the object (over GRASP_OUTLIER from their medoid): then
-        turned as the medoid.  One frame's rotation from the fingertips can be far off (101 deg in a
-        synthetic pour, its neighbours 8-16), and a carried object keeps it; so does its place, which is
-        the median of the last GRASP_FRAMES."""
-        T_obj_grip = np.linalg.inv(self.trackers[k].T) @ T_grip
+    def _grasp(self, k: int, i: int, T_hold: np.ndarray) -> np.ndarray:
+        """T_hold_obj of a grasp of object k in frame i: the hand's hold as it is, unless its rotation is
+        an outlier among its last frames at the object (over GRASP_OUTLIER from their medoid): then turned
+        as the medoid.  One frame's lift can be far off (the fingertips' axis by 101 deg in a synthetic
+        pour, its neighbours 8-16), and a carried object keeps it; so does its place, which is the median
+        of the last GRASP_FRAMES.  The hold turns as the palm, not as the fingertips' axis, whose lift
+        turns it more (``palm_from_hand``); it is at the pinch, which moves on the palm as fingers close."""
+        T_obj_hold = np.linalg.inv(self.trackers[k].T) @ T_hold
         recent = [T for j, T in self.at_object[k] if i - j <= STAY_GAP]
         if len(recent) >= 3:
             rotations = [T[:3, :3] for T in recent]
             medoid = min(rotations, key=lambda a: sum(geo.rotation_distance(a, b) for b in rotations))
-            if geo.rotation_distance(medoid, T_obj_grip[:3, :3]) > GRASP_OUTLIER:
-                T_obj_grip = geo.make_T(medoid, T_obj_grip[:3, 3])
+            if geo.rotation_distance(medoid, T_obj_hold[:3, :3]) > GRASP_OUTLIER:
+                T_obj_hold = geo.make_T(medoid, T_obj_hold[:3, 3])
         if len(recent) >= GRASP_FRAMES:
-            T_obj_grip[:3, 3] = np.median([T[:3, 3] for T in recent[-GRASP_FRAMES:]], axis=0)
-        return np.linalg.inv(T_obj_grip)
+            T_obj_hold[:3, 3] = np.median([T[:3, 3] for T in recent[-GRASP_FRAMES:]], axis=0)
+        return np.linalg.inv(T_obj_hold)
 
     def _correct(self, k: int, points: np.ndarray, T: np.ndarray, T_cam_ref: np.ndarray, max_step) -> bool:
         """Object k's pose by ICP from the prediction T against the scene ``points`` about it (the hand
@@ -455,6 +460,8 @@ class _Tracking:
         if the camera's pose cannot be found in it."""
         hand, rest = hand_points(scene, kp)
         T_grip = gripper_from_hand(kp)[0] if kp is not None else None
+        # What a held object moves with: the pinch, turned as the palm (``palm_from_hand``).
+        T_hold = geo.make_T(palm_from_hand(kp)[:3, :3], T_grip[:3, 3]) if kp is not None else None
         pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0) if kp is not None else None
         pulling = pinch is not None and any(p is not None for p in self.part)
         # What moves with the hand is not the static scene: the hand as the image shows it,
@@ -463,7 +470,7 @@ class _Tracking:
             static &= np.linalg.norm(sample - pinch, axis=1) > MOVING_PART
         for k, tr in enumerate(self.trackers):  # and what they carry (about where it was, if the hand is unseen)
             if self.held[k] is not None:
-                T, margin = (tr.T, CARRIED) if T_grip is None else (T_grip @ self.held[k], CARRIED_MARGIN)
+                T, margin = (tr.T, CARRIED) if T_hold is None else (T_hold @ self.held[k], CARRIED_MARGIN)
                 static &= np.linalg.norm(sample - T[:3, 3], axis=1) > tr.radius + margin
         still = sample[static]
         T_cam_ref = self.odometry.update(still, colors_at(still, rgb, K))
@@ -472,8 +479,8 @@ class _Tracking:
         if pulling:  # nor is it, from now on, where it was
             self.odometry.forget(geo.transform_points(np.linalg.inv(T_cam_ref), pinch[None])[0], MOVING_PART)
         for k, tr in enumerate(self.trackers):
-            if self.held[k] is not None and T_grip is not None:
-                self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_grip @ self.held[k]
+            if self.held[k] is not None and T_hold is not None:
+                self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_hold @ self.held[k]
             T = T_cam_ref @ self.T_ref_obj[k]
             if tr.portable and self.held[k] is None and not len(tr.near(hand, T)):  # a fixed one: see the docstring
                 points = rest if masks is None else backproject(depth, K, config.depth_stride,
@@ -487,8 +494,8 @@ class _Tracking:
             gone, in_view = seen_through(model, depth, K)
             if self._may_have_taken(k, i):
                 if in_view.sum() >= 30 and gone.sum() > TAKEN_SHARE * in_view.sum():  # taken away, unseen
-                    arrived, left, T_gripper_obj = self.reached[k]
-                    self._take(k, T_gripper_obj)
+                    arrived, left, T_hold_obj = self.reached[k]
+                    self._take(k, T_hold_obj)
                     dist[k, arrived:left + 1] = 0.0  # the fingers were on it while the pinch stayed, hidden
                     self.reached[k] = None
             if self.held[k] is None:  # a held model moves with the hand's noisy pose: nothing to see through
@@ -497,7 +504,7 @@ class _Tracking:
                 model = np.concatenate([model, geo.transform_points(T_grip, self.part[k])])
             models.append(cKDTree(model))  # each frame's model, queried by every object's distance
             if T_grip is not None and tr.portable and self.held[k] is None and len(model):
-                self._pinch_seen(k, i, models[k].query(T_grip[:3, 3])[0], T_grip)
+                self._pinch_seen(k, i, models[k].query(T_grip[:3, 3])[0], T_hold)
         for k, tr in enumerate(self.trackers):
             fingers = hand
             for j, other in enumerate(models):  # what the fingers hold (or just put down) is not the hand
@@ -523,7 +530,7 @@ class _Tracking:
             if grips and tr.portable and self.held[k] is None:
                 if not any(0 < i - j <= STAY_GAP for j, _ in self.at_object[k]):  # it arrived unseen
                     self._remeasure(k, rest, T_cam_ref)
-                self._take(k, self._grasp(k, i, T_grip))
+                self._take(k, self._grasp(k, i, T_hold))
             elif grips and not tr.portable and self.part[k] is None:
                 model = tr.points_cam()
                 patch = model[np.linalg.norm(model - pinch, axis=1) < GRIPPED_PART]
@@ -535,6 +542,42 @@ class _Tracking:
                 self.held[k] = self.part[k] = None
                 self.grasp_width[k] = []
         return True
+
+
+def _rigid_holds(T_obj_grip: np.ndarray, frames: np.ndarray, events: list[dict], name: str) -> np.ndarray:
+    """The gripper in the frame of portable object ``name`` held, from each close on it to the next
+    open: one pose, the hold's mean (of the rotations within HOLD_OUTLIER of their medoid).  Fingers
+    that hold an object do not slide on it; the object turns with the palm (``_Tracking._grasp``), and
+    the fingertips' axis, lifted about it, would make its carry in the frame of what it is carried to
+    turn as that axis does: a synthetic pour's gripper, so seen every 0.5 s, turned 17-68 deg, the true
+    hand 1-3 (and in the true pour 25-35)."""
+    out = T_obj_grip.copy()
+    closes = [e["frame"] for e in events if e["object"] == name and e["event"] == "close"]
+    for start in closes:
+        end = min((e["frame"] for e in events if e["object"] == name and e["event"] == "open"
+                   and e["frame"] > start), default=np.inf)
+        held = (frames >= start) & (frames < end)
+        if held.any():
+            R = T_obj_grip[held, :3, :3]
+            angles = np.arccos(np.clip((np.einsum("aij,bij->ab", R, R) - 1) / 2, -1.0, 1.0))
+            near = angles[np.argmin(angles.sum(axis=1))] <= HOLD_OUTLIER  # of the medoid
+            out[held] = geo.make_T(Rotation.from_matrix(R[near]).mean().as_matrix(),
+                                   np.median(T_obj_grip[held, :3, 3], axis=0))
+    return out
+
+
+def _smooth_relative(T: np.ndarray, breaks: list[int], config: ExtractConfig) -> np.ndarray:
+    """An object's pose in the interactive object's frame (N, 4, 4), smoothed as the gripper's trajectory
+    is, over the frames where both are known, never across an event.  While the hand carries the
+    interactive object, that object's pose is the hand's lift of each frame: raw, a carried container's
+    pose relative to the plate it was poured on turned by 34 deg a frame (median; the truth 0.1), and
+    the carry the policy learns in the plate's frame with it; smoothed, 2.5 deg a frame, and its tilt
+    (the pour) off the truth's by 9 deg (median) rather than 16."""
+    known = np.flatnonzero(np.isfinite(T[:, 0, 0]))
+    out = T.copy()
+    inverse = np.linalg.inv(T[known])  # smoothed as the interactive object seen from the other: its own
+    out[known] = np.linalg.inv(smooth_poses(inverse, known, config.trajectory_window, breaks, config.rotation_window))
+    return out
 
 
 def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, plane, elapsed) -> Demo:
@@ -572,6 +615,8 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
 
     T_cam_obj = T_cam_objs[main]
     T_obj_grip_raw = np.linalg.inv(T_cam_obj[frames]) @ grip_cam
+    if trackers[main].portable:
+        T_obj_grip_raw = _rigid_holds(T_obj_grip_raw, frames, events, trackers[main].name)
     breaks = [e["frame"] for e in events]
     T_sig = smooth_poses(T_obj_grip_raw, frames, config.smoothing_window, breaks)
     w_sig = smooth_series(width[:, None], frames, config.smoothing_window, breaks)[:, 0]
@@ -585,7 +630,7 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     segments = interaction_segments(events, cps, int(frames[0]), config.segments.goal_margin)
 
     inv_main = np.linalg.inv(T_cam_obj)
-    others = {trackers[k].name: inv_main @ T_cam_objs[k] for k in order[1:]}
+    others = {trackers[k].name: _smooth_relative(inv_main @ T_cam_objs[k], breaks, config) for k in order[1:]}
     clouds = {"object": trackers[main].points}
     ref = int(np.flatnonzero(tracked)[0])
     for k in order[1:]:
