@@ -550,7 +550,7 @@ def _rigid_holds(T_obj_grip: np.ndarray, frames: np.ndarray, events: list[dict],
     that hold an object do not slide on it; the object turns with the palm (``_Tracking._grasp``), and
     the fingertips' axis, lifted about it, would make its carry in the frame of what it is carried to
     turn as that axis does: a synthetic pour's gripper, so seen every 0.5 s, turned 17-68 deg, the true
-    hand 1-3 (and in the true pour 25-35)."""
+    hand 0-5 (in the true pour 14-45)."""
     out = T_obj_grip.copy()
     closes = [e["frame"] for e in events if e["object"] == name and e["event"] == "close"]
     for start in closes:
