@@ -175,6 +175,11 @@ def rotation_distance(R1: np.ndarray, R2: np.ndarray) -> float:
     return rotation_angle(R1.T @ R2)
 
 
+def rotation_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``rotation_distance`` broadcast over stacks of rotations A and B (..., 3, 3)."""
+    return np.arccos(np.clip(((A * B).sum(axis=(-2, -1)) - 1) / 2, -1.0, 1.0))
+
+
 def project(points_world: np.ndarray, T_world_cam: np.ndarray | None, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pinhole projection (OpenCV camera frame): pixel coordinates (..., 2) and depths (...) of world points
     (of camera-frame points if T_world_cam is None)."""

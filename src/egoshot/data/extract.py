@@ -559,7 +559,7 @@ def _rigid_holds(T_obj_grip: np.ndarray, frames: np.ndarray, events: list[dict],
         held = (frames >= start) & (frames < end)
         if held.any():
             R = T_obj_grip[held, :3, :3]
-            angles = np.arccos(np.clip((np.einsum("aij,bij->ab", R, R) - 1) / 2, -1.0, 1.0))
+            angles = geo.rotation_distances(R[:, None], R[None])
             near = angles[np.argmin(angles.sum(axis=1))] <= HOLD_OUTLIER  # of the medoid
             out[held] = geo.make_T(Rotation.from_matrix(R[near]).mean().as_matrix(),
                                    np.median(T_obj_grip[held, :3, 3], axis=0))

@@ -249,23 +249,19 @@ def jaw_mean_rotation(R: np.ndarray, near: np.ndarray, outlier: float = np.radia
     index swapped), after dropping those over ``outlier`` from the medoid; returned in the sign nearer
     ``near``."""
     both = np.stack([R, R @ HALF_TURN])  # (2, N, 3, 3)
-    pair = np.minimum(*(_angles(b[:, None], R[None]) for b in both))  # (N, N)
+    pair = np.minimum(*(geo.rotation_distances(b[:, None], R[None]) for b in both))  # (N, N)
     medoid = R[int(np.argmin(pair.sum(axis=1)))]
-    aligned = np.where((_angles(both[1], medoid) < _angles(both[0], medoid))[:, None, None],
-                       both[1], both[0])
-    keep = _angles(aligned, medoid) <= outlier
+    flipped = geo.rotation_distances(both[1], medoid) < geo.rotation_distances(both[0], medoid)
+    aligned = np.where(flipped[:, None, None], both[1], both[0])
+    keep = geo.rotation_distances(aligned, medoid) <= outlier
     mean = Rotation.from_matrix(aligned[keep]).mean().as_matrix()
-    return mean if _angles(mean, near) <= _angles(mean @ HALF_TURN, near) else mean @ HALF_TURN
+    nearer = geo.rotation_distances(mean, near) <= geo.rotation_distances(mean @ HALF_TURN, near)
+    return mean if nearer else mean @ HALF_TURN
 
 
 def jaw_rotation_distance(A: np.ndarray, B: np.ndarray) -> float:
     """The angle (rad) between two parallel grippers' rotations, half a turn about z being the same jaws."""
     return min(geo.rotation_distance(A, B), geo.rotation_distance(A @ HALF_TURN, B))
-
-
-def _angles(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``geo.rotation_distance`` broadcast over rotations A and B (..., 3, 3)."""
-    return np.arccos(np.clip(((A * B).sum(axis=(-2, -1)) - 1) / 2, -1.0, 1.0))
 
 
 def _closed_after(events: list[dict]) -> bool:
