@@ -72,7 +72,8 @@ def main() -> None:
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--trials", type=int, default=40)
-    ap.add_argument("--ablations", action="store_true", help="also the ablation rows (more training)")
+    ap.add_argument("--ablations", action="store_true",
+                    help="also the fine-control comparison and the ablation rows (six systems and a training more)")
     ap.add_argument("--out", default=None, help="keep the runs here (default: a temporary folder)")
     ap.add_argument("--jobs", type=int, default=1)
     args = ap.parse_args()

@@ -140,7 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--out", default=None, metavar="DIR", help="default: runs/<task>-<preset>-<seed>; an "
                     "existing one is resumed (its finished stages kept), or started afresh with --force")
     rn.add_argument("--trials", type=_positive, default=40, help="per system (the paper's protocol: 40)")
-    rn.add_argument("--no-ablations", action="store_true", help="skip the ablation table")
+    rn.add_argument("--ablations", action=argparse.BooleanOptionalAction, default=None,
+                    help="also the fine-control comparison (Table 2) and the ablations (Table 3): six more systems "
+                    "and a training (default: with --preset full only)")
     rn.add_argument("--jobs", type=_positive, default=2, help="stages run at once (trainings, systems' "
                     "evaluations), a process each (default 2: one per core of a 2-core machine)")
     rn.add_argument("--force", action="store_true", help="start --out afresh if it exists")
@@ -241,7 +243,7 @@ def cmd_run(args) -> int:
 
     out = args.out or f"runs/{args.task}-{args.preset}-{args.seed}"
     config = RunConfig(task=args.task, preset=args.preset, seed=args.seed, trials=args.trials,
-                       ablations=not args.no_ablations, jobs=args.jobs)
+                       ablations=args.ablations, jobs=args.jobs)
     summary = run(config, out, force=args.force, progress=True)
     print(f"{args.task}: egoshot over {summary['episodes']} trials")
     print(format_table(summary))

@@ -26,6 +26,7 @@ def test_report_has_the_tables_and_says_what_helps(tmp_path):
             "within the trials' noise: two standard errors of the difference, 0.42)") in text
     assert "- point cloud: success 0.10 without it vs 0.70 with it: it helps." in text
     assert "- keyframes: success 0.80 without it vs 0.70 with it: it does not help here" in text
+    assert "were not run" not in text
     assert (tmp_path / "plots" / "success.png").stat().st_size > 1000
 
 
@@ -37,4 +38,5 @@ def test_a_win_within_the_noise_is_said_to_be(tmp_path):
     summary = {**results["egoshot"], "seconds": {"total": 12.0}}
     text = write_report(summary, results, systems, RunConfig(task="scale-grape", trials=10), tmp_path).read_text()
     assert "The full system beats every baseline." in text
+    assert "were not run: `egoshot run --ablations` adds them" in text  # this report has no Table 2 or 3
     assert "Its margin over single egocentric DP, 0.10, is within the trials' noise" in text

@@ -18,13 +18,21 @@ def test_plan_runs_each_stage_after_what_it_needs(tmp_path, ablations):
             assert order.index(need) < order.index(stage), (stage, need)
     assert {f"eval {name}" for name in _systems(tmp_path, config)} <= set(plan)
     assert ("state-only" in plan) == ablations
+    groups = {group for group, _, _ in _systems(tmp_path, config).values()}
+    assert groups == ({"system", "baseline", "fine", "ablation"} if ablations else {"system", "baseline"})
     # The full system's chain, the longest, is taken first; the baselines fill the other core.
     assert order.index("eval egoshot") < order.index("bc")
 
 
+def test_the_ablations_come_with_the_full_preset_unless_asked():
+    assert not RunConfig(preset="quick").ablations and RunConfig(preset="full").ablations
+    assert RunConfig(preset="quick", ablations=True).ablations
+    assert not RunConfig(preset="full", ablations=False).ablations
+
+
 def test_a_run_resumes_only_what_is_missing(tmp_path, monkeypatch):
     monkeypatch.setenv("EGOSHOT_CACHE", str(tmp_path / "cache"))  # the smoke members, apart from real ones
-    config = RunConfig(task="scale-grape", preset="smoke", trials=1, fine_steps=200, jobs=2)
+    config = RunConfig(task="scale-grape", preset="smoke", trials=1, fine_steps=200, ablations=True, jobs=2)
     out = tmp_path / "run"
     first = run(config, out, progress=False)
     stages = set(_plan(out, config))

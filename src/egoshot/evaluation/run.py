@@ -8,12 +8,17 @@ resumes where it stopped; the training inside a stage resumes from its checkpoin
 3. ``bundle/``     the egocentric diffusion policy on the proliferated demo, its ensemble with the
                    pretrained policies fine-tuned on the same demo (``finetuned/``, then
                    ``bundle/ensemble``) and its SAC fine controller (``bundle/fine``);
-4. ``baselines/``  a behaviour-cloning policy and a state-only policy on the same demo;
+4. ``baselines/``  a behaviour-cloning policy on the same demo (and, with the ablations, a state-only one);
 5. ``results/``    every system evaluated with the paper's protocol -- 40 trials, the task's object
                    variants in turn (pull-drawer 4 x 10, open-box and pour-seasoning 2 x 20) -- on
                    seeds from ``EVAL_SEED + 1000 * seed``, never used in development or training;
-6. ``report.md``   the tables (systems and baselines as the paper's Table 1, the fine controllers as
-                   its Table 2, the ablations as its Table 3), ``plots/`` and ``rollout.mp4``.
+6. ``report.md``   the tables (systems and baselines as the paper's Table 1; with ``ablations``, the
+                   fine controllers as its Table 2 and the ablations as its Table 3), ``plots/`` and
+                   ``rollout.mp4``.
+
+The ablations are on by default with the full preset only: they add six systems to evaluate and a
+training, and a quick run is for the headline table (pour-seasoning's evaluations with them take
+25 min of a 40 min run on two cores).
 
 The stages after the demo run side by side, one per core, each once those it needs are done
 (``_plan``): the baselines train beside the egocentric policy, and systems are evaluated while SAC
@@ -46,8 +51,12 @@ class RunConfig:
     seed: int = 0
     trials: int = TRIALS
     fine_steps: int = 20_000
-    ablations: bool = True
+    ablations: bool | None = None  # Tables 2 and 3 (see the module docstring); None: with the full preset only
     jobs: int = 2  # stages (trainings, systems' evaluations) at once, each in a process of its own: one per core
+
+    def __post_init__(self):
+        if self.ablations is None:
+            object.__setattr__(self, "ablations", self.preset == "full")
 
 
 def _stage(name: str, progress: bool) -> None:
@@ -308,7 +317,8 @@ def _slug(name: str) -> str:
 
 def _systems(out: Path, config: RunConfig) -> dict:
     """name -> (group, the stages it needs, executor factory): the full system, the baselines, the fine
-    controllers compared and the ablations, loading what the stages saved in ``out`` when made."""
+    controllers compared and the ablations (those two with ``config.ablations``), loading what the stages
+    saved in ``out`` when made."""
     from egoshot.control.executor import CoarseExecutor
     from egoshot.policies.keypose import KeyposePolicy
     from egoshot.refine.fine import ProportionalFine
@@ -332,17 +342,20 @@ def _systems(out: Path, config: RunConfig) -> dict:
     systems = {
         "egoshot": ("system", ("fine",), lambda: CoarseExecutor(load("bundle"), seed=seed, policy=load("ensemble"),
                                                                 fine=load("fine"))),
+        # The baselines in the order a free core takes them, the weakest (whose trials run to the step
+        # limit) not last: simulated on pour-seasoning's stage times, last it ran alone at the end, 25 min
+        # in all instead of 23.5.
         "single egocentric DP": ("baseline", ("policy",), lambda: CoarseExecutor(load("bundle"), seed=seed)),
-        "behaviour cloning": ("baseline", ("bc",), lambda: CoarseExecutor(load("bc"), seed=seed)),
         "classical control": ("baseline", ("policy",),
                               lambda: CoarseExecutor(load("bundle"), policy=KeyposePolicy(load("bundle")))),
-        "fine: none": ("fine", ("ensemble",), lambda: CoarseExecutor(load("bundle"), seed=seed,
-                                                                    policy=load("ensemble"))),
-        "fine: classical": ("fine", ("ensemble",), lambda: CoarseExecutor(
-            load("bundle"), seed=seed, policy=load("ensemble"), fine=ProportionalFine())),
+        "behaviour cloning": ("baseline", ("bc",), lambda: CoarseExecutor(load("bc"), seed=seed)),
     }
     if config.ablations:
         systems.update({
+            "fine: none": ("fine", ("ensemble",), lambda: CoarseExecutor(load("bundle"), seed=seed,
+                                                                        policy=load("ensemble"))),
+            "fine: classical": ("fine", ("ensemble",), lambda: CoarseExecutor(
+                load("bundle"), seed=seed, policy=load("ensemble"), fine=ProportionalFine())),
             "w/o point cloud": ("ablation", ("state-only", "fine"),
                                 lambda: CoarseExecutor(load("state-only"), seed=seed, fine=load("fine"))),
             "w/o bagging": ("ablation", ("fine",),
@@ -452,6 +465,9 @@ def write_report(summary: dict, results: dict, systems: dict, config: RunConfig,
              f"{EVAL_SEED + 1000 * config.seed}. Counts are trials that completed each subtask in order.", "",
              "## Full system and baselines (as the paper's Table 1)", "", *table(group("system") + group("baseline")),
              "", verdict, ""]
+    if not group("fine") and not group("ablation"):
+        lines += ["The fine-control comparison (the paper's Table 2) and the ablations (its Table 3) were not run: "
+                  "`egoshot run --ablations` adds them (the full preset has them by default).", ""]
     if group("fine"):
         lines += ["## Fine control (as the paper's Table 2): the ensemble's coarse actions refined by", "",
                   *table(group("fine") + ["egoshot"]), ""]
