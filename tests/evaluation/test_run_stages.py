@@ -43,10 +43,18 @@ def test_a_run_resumes_only_what_is_missing(tmp_path, monkeypatch):
     ensemble = json.loads((out / "bundle" / "ensemble" / "ensemble.json").read_text())
     assert ensemble["members"] == ["pick-place", "articulated", "egocentric"] and not any(ensemble["primitive"])
 
+    assert first["resumed"] == []
     (out / "results" / "behaviour-cloning.json").unlink()
+    # The pretrained members are not trained again once fine-tuned, even where the cache lost them.
+    monkeypatch.setenv("EGOSHOT_CACHE", str(tmp_path / "empty"))
     again = run(config, out, progress=False)
-    assert set(again["seconds"]) & stages == {"eval behaviour cloning"}
+    assert set(stages) - set(again["resumed"]) == {"eval behaviour cloning", "pretrained pick-place",
+                                                   "pretrained articulated"}
+    assert not (tmp_path / "empty").exists() or not any((tmp_path / "empty").iterdir())
     assert again["baselines"]["behaviour cloning"]["episodes"] == 1
+    # The report keeps each stage's time from when it ran, and says the run was resumed.
+    assert again["seconds"]["policy"] == first["seconds"]["policy"]
+    assert "it resumed a run in which" in (out / "report.md").read_text()
 
     # A result the user broke is named, with what to do, instead of a traceback.
     (out / "results" / "behaviour-cloning.json").write_text("{bad")

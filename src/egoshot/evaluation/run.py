@@ -85,18 +85,26 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     t0 = time.perf_counter()
     times = {}
     rec, demo_path = out / "recording", out / "demo"
+    plan = _plan(out, config)
+    # The stages an earlier invocation did in ``out`` (the pretrained members are kept in the cache instead)
+    resumed = [s for s, output in (("synth", rec / "camera.json"), ("extract", demo_path / "demo.json"))
+               if output.is_file()]
+    resumed += [s for s in plan if not s.startswith("pretrained ") and _done(out, config, s)]
     if not (rec / "camera.json").is_file():
         _stage("synthesising the egocentric recording", progress)
         t = time.perf_counter()
         synthesize(SynthConfig(task=config.task, seed=config.seed), rec, force=True, progress=progress)
         times["synth"] = round(time.perf_counter() - t, 1)
+        _record(out, times)
     if not (demo_path / "demo.json").is_file():
         _stage("extracting the demo", progress)
         t = time.perf_counter()
         demo = extract(rec, ExtractConfig(hands="simulated", seed=config.seed), progress=progress)
         times["extract"] = round(time.perf_counter() - t, 1)
         write_demo(demo, rec, demo_path, force=True)
+        _record(out, times)
     times.update(_run_stages(out, config, progress))
+    recorded = {s: t for s, t in _record(out, {}).items() if s in plan or s in ("synth", "extract")}
 
     systems = _systems(out, config)
     results = {name: _read_result(out, name) for name in systems}
@@ -108,11 +116,26 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
                "baselines": {n: r for n, r in results.items() if systems[n][0] == "baseline"},
                "fine_control": {n: r for n, r in results.items() if systems[n][0] == "fine"},
                "ablations": {n: r for n, r in results.items() if systems[n][0] == "ablation"},
-               "seconds": {**times, "total": round(time.perf_counter() - t0, 1)}, "video": str(video)}
+               "seconds": {**recorded, "total": round(time.perf_counter() - t0, 1)},
+               "resumed": resumed, "video": str(video)}
     write_report(summary, results, systems, config, out)
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary))
     return summary
+
+
+def _record(out: Path, times: dict[str, float]) -> dict[str, float]:
+    """Every stage's seconds in ``out`` so far, with ``times`` added: kept in ``seconds.json`` as each
+    stage ends, so that a resumed run reports each stage's time from when it ran."""
+    path = out / "seconds.json"
+    try:
+        recorded = json.loads(path.read_text())
+    except (OSError, ValueError):  # none yet, or broken: the times are a record, not an input
+        recorded = {}
+    recorded.update(times)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(recorded))
+    return recorded
 
 
 def _read_result(out: Path, name: str) -> dict:
@@ -140,10 +163,11 @@ def _plan(out: Path, config: RunConfig) -> dict[str, tuple[str, ...]]:
 
 def _done(out: Path, config: RunConfig, stage: str) -> bool:
     """Whether ``stage``'s output is in ``out`` (each stage writes its output atomically, last)."""
-    if stage.startswith("pretrained "):
+    if stage.startswith("pretrained "):  # needed only to fine-tune it: not again once that is done
         from egoshot.policies.pretrained import is_cached
 
-        return is_cached(_member_configs(config)[stage.split(" ", 1)[1]])
+        group = stage.split(" ", 1)[1]
+        return _done(out, config, f"finetune {group}") or is_cached(_member_configs(config)[group])
     if stage.startswith("finetune "):
         return (_finetuned(out, stage.split(" ", 1)[1]) / "policy" / "config.json").is_file()
     if stage.startswith("eval "):
@@ -191,6 +215,7 @@ def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float
             t = time.perf_counter()
             _do(str(out), config, stage, progress)
             times[stage] = round(time.perf_counter() - t, 1)
+            _record(out, {stage: times[stage]})
         return times
     from tqdm import tqdm
 
@@ -222,6 +247,7 @@ def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float
                                     f"is above): delete what it names as corrupt, if anything, then run again to "
                                     f"resume {out}")
                 times[stage] = round(time.perf_counter() - t, 1)
+                _record(out, {stage: times[stage]})
                 bar.update()
                 say(f"[{time.strftime('%H:%M:%S')}] {stage}: done in {times[stage]:.0f} s")
     finally:
@@ -482,7 +508,10 @@ def write_report(summary: dict, results: dict, systems: dict, config: RunConfig,
             lines.append(f"- {n[4:]}: success {results[n]['final_success_rate']:.2f} without it vs {full:.2f} "
                          f"with it: it {verdict}.")
         lines.append("")
+    resumed = summary.get("resumed")
     lines += ["## Time", "", *[f"- {k}: {v} s" for k, v in summary["seconds"].items()], "",
+              *([f"The total is this invocation's: it resumed a run in which {len(resumed)} stages were done "
+                 "(their times, where recorded, are from when they ran).", ""] if resumed else []),
               "![success per subtask](plots/success.png)", "", "![a rollout's path](plots/trajectory.png)", "",
               "That rollout of the full system: `rollout.mp4`.", ""]
     (out / "plots").mkdir(exist_ok=True)
