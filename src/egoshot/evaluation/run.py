@@ -86,17 +86,17 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     times = {}
     rec, demo_path = out / "recording", out / "demo"
     plan = _plan(out, config)
+    synthesised, extracted = (rec / "camera.json").is_file(), (demo_path / "demo.json").is_file()
     # The stages an earlier invocation did in ``out`` (the pretrained members are kept in the cache instead)
-    resumed = [s for s, output in (("synth", rec / "camera.json"), ("extract", demo_path / "demo.json"))
-               if output.is_file()]
+    resumed = [s for s, done in (("synth", synthesised), ("extract", extracted)) if done]
     resumed += [s for s in plan if not s.startswith("pretrained ") and _done(out, config, s)]
-    if not (rec / "camera.json").is_file():
+    if not synthesised:
         _stage("synthesising the egocentric recording", progress)
         t = time.perf_counter()
         synthesize(SynthConfig(task=config.task, seed=config.seed), rec, force=True, progress=progress)
         times["synth"] = round(time.perf_counter() - t, 1)
         _record(out, times)
-    if not (demo_path / "demo.json").is_file():
+    if not extracted:
         _stage("extracting the demo", progress)
         t = time.perf_counter()
         demo = extract(rec, ExtractConfig(hands="simulated", seed=config.seed), progress=progress)
@@ -104,7 +104,7 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
         write_demo(demo, rec, demo_path, force=True)
         _record(out, times)
     times.update(_run_stages(out, config, progress))
-    recorded = {s: t for s, t in _record(out, {}).items() if s in plan or s in ("synth", "extract")}
+    recorded = {s: t for s, t in _recorded(out).items() if s in plan or s in ("synth", "extract")}
 
     systems = _systems(out, config)
     results = {name: _read_result(out, name) for name in systems}
@@ -124,18 +124,19 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
     return summary
 
 
-def _record(out: Path, times: dict[str, float]) -> dict[str, float]:
-    """Every stage's seconds in ``out`` so far, with ``times`` added: kept in ``seconds.json`` as each
-    stage ends, so that a resumed run reports each stage's time from when it ran."""
-    path = out / "seconds.json"
+def _recorded(out: Path) -> dict[str, float]:
+    """Every stage's seconds in ``out`` so far (``_record``)."""
     try:
-        recorded = json.loads(path.read_text())
+        return json.loads((out / "seconds.json").read_text())
     except (OSError, ValueError):  # none yet, or broken: the times are a record, not an input
-        recorded = {}
-    recorded.update(times)
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(recorded))
-    return recorded
+        return {}
+
+
+def _record(out: Path, times: dict[str, float]) -> None:
+    """``times`` added to ``seconds.json``, written as each stage ends, so that a resumed run reports
+    each stage's time from when it ran."""
+    with atomic_path(out / "seconds.json") as tmp:
+        tmp.write_text(json.dumps({**_recorded(out), **times}))
 
 
 def _read_result(out: Path, name: str) -> dict:
