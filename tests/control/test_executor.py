@@ -236,6 +236,30 @@ def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_
     assert ex.gaps == []
 
 
+def test_a_policy_turning_away_from_the_keyframe_pose_is_taken_onto_it(pick_and_place_demo):
+    """Once within KEY_NEAR, a policy that turns away (the gap STALL_GAIN over its least so far) has
+    passed the event's pose: it is taken onto it, though still closing in fast enough not to stall; one
+    that turns away without coming within KEY_NEAR is left to it."""
+    _, ex = _at_first_phase(pick_and_place_demo)
+    key = ex._keypose()
+    ee = {"T": key}
+    ex.env = SimpleNamespace(ee_T=lambda: ee["T"], controller=None)
+    ex.queue = [np.zeros(7)]  # the policy does not ask
+    at = lambda gap: key @ geo.make_T(p=[0.0, 0.0, -gap])
+    for gap in (2.0 * KEY_NEAR, 1.2 * KEY_NEAR, 1.5 * KEY_NEAR):  # nearest outside KEY_NEAR: left alone
+        ee["T"] = at(gap)
+        assert not ex._at_keyframe(np.eye(4))
+    ex.gaps = []
+    nearest = 0.9 * KEY_NEAR - 9 * STALL_GAIN
+    for k in range(4):  # closing in, 3 STALL_GAIN a step
+        ee["T"] = at(0.9 * KEY_NEAR - 3 * STALL_GAIN * k)
+        assert not ex._at_keyframe(np.eye(4))
+    ee["T"] = at(nearest + 0.5 * STALL_GAIN)  # a wobble
+    assert not ex._at_keyframe(np.eye(4))
+    ee["T"] = at(nearest + 1.5 * STALL_GAIN)  # turned away
+    assert ex._at_keyframe(np.eye(4)) and ex.servo == 1 and not ex.closed
+
+
 def test_a_close_the_arm_cannot_hold_is_turned_about_its_closing_axis(grape_env, pick_and_place_demo):
     """A grasp pose tilted forward, far out, until the Panda's wrist is at its limit there (as open-box's
     demo pinched its lid's fin) is turned about the jaws' closing axis until every joint is JOINT_MARGIN

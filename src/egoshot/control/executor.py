@@ -12,8 +12,9 @@ the robot's control rate, within the safety limits.
 
 The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
 of the event's pose in the reference frame, when the policy asks for the event or has stopped closing
-in on it (or within KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON; to a close,
-down its approach line) and the gripper closes or opens there.  Asked farther away, the event is
+in on it, or once it turns away after coming within KEY_NEAR (or within KEY_REACHED anyway), the
+robot goes onto that pose (to within KEY_ON; to a close, down its approach line) and the gripper
+closes or opens there.  Asked farther away, the event is
 refused, and the rest of the plan, which presupposes it, is dropped.  With ``keyframes=False`` (the
 ablation) the policy's own gripper command decides.  A close goes where a parallel gripper can close
 and the arm can hold (``_keypose``), which may not be the demo's pose; the robot then holds the object
@@ -45,6 +46,9 @@ KEY_ON = 0.003  # m: on the pose: the gripper acts (a 1 cm miss pinches a grape 
 # STALL_STEPS coarse steps -- is hovering by it (pull-drawer's carry: 7-11 cm over the drawer for 14
 # steps, the open request never coming): the event is due, so the arm goes onto the pose.
 STALL_STEPS, STALL_GAIN = 3, 0.01
+# Come within KEY_NEAR and then turning away (the gap STALL_GAIN over its least) is past its nearest:
+# the event is due there too.  pour-seasoning's full system, 10.5 cm from the container's release, was
+# 13.4 cm away one coarse step later and went back over the plate, the container never let go.
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose (and as many more to its pre-grasp)
 PRE_GRASP = 0.05  # m: back along the approach from a close's pose, where the arm lines up first
 DWELL = 1  # coarse steps still after each gripper event, for the gripper to act
@@ -222,7 +226,9 @@ class CoarseExecutor:
         asks = bool(self.queue) and bool(self.queue[0][6] > 0.5) != self.closed
         self.gaps.append(gap)
         stalled = len(self.gaps) > STALL_STEPS and self.gaps[-1 - STALL_STEPS] - gap < STALL_GAIN
-        if gap < KEY_REACHED or ((asks or stalled) and gap < KEY_NEAR):
+        nearest = min(self.gaps)
+        turned_away = nearest < KEY_NEAR and gap > nearest + STALL_GAIN
+        if gap < KEY_REACHED or ((asks or stalled) and gap < KEY_NEAR) or turned_away:
             self.servo, self.pre_steps = 1, 0
             self.target = self._servo_target(key)
             return True
