@@ -83,7 +83,6 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    times = {}
     rec, demo_path = out / "recording", out / "demo"
     plan = _plan(out, config)
     synthesised, extracted = (rec / "camera.json").is_file(), (demo_path / "demo.json").is_file()
@@ -94,16 +93,14 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
         _stage("synthesising the egocentric recording", progress)
         t = time.perf_counter()
         synthesize(SynthConfig(task=config.task, seed=config.seed), rec, force=True, progress=progress)
-        times["synth"] = round(time.perf_counter() - t, 1)
-        _record(out, times)
+        _record(out, {"synth": round(time.perf_counter() - t, 1)})
     if not extracted:
         _stage("extracting the demo", progress)
         t = time.perf_counter()
         demo = extract(rec, ExtractConfig(hands="simulated", seed=config.seed), progress=progress)
-        times["extract"] = round(time.perf_counter() - t, 1)
         write_demo(demo, rec, demo_path, force=True)
-        _record(out, times)
-    times.update(_run_stages(out, config, progress))
+        _record(out, {"extract": round(time.perf_counter() - t, 1)})
+    _run_stages(out, config, progress)
     recorded = {s: t for s, t in _recorded(out).items() if s in plan or s in ("synth", "extract")}
 
     systems = _systems(out, config)
@@ -195,11 +192,11 @@ def _demos_per_kind(config: RunConfig) -> int:
     return 2 if config.preset == "smoke" else 20  # smoke: checks that the flow runs, learns nothing
 
 
-def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float]:
+def _run_stages(out: Path, config: RunConfig, progress: bool) -> None:
     """Run the stages not yet done, each once those it needs are, at most ``config.jobs`` at a time,
     each in a process of its own with one thread (two one-thread trainings side by side do more than
     one on two threads: x1.5 on two, measured on the diffusion policy), or, with one job, in this
-    process in the plan's order.  Returns the seconds each took."""
+    process in the plan's order.  Each stage's seconds go to ``seconds.json`` as it ends (``_record``)."""
     import multiprocessing
     import multiprocessing.connection
     import signal
@@ -207,17 +204,15 @@ def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float
 
     plan = _plan(out, config)
     todo = [s for s in plan if not _done(out, config, s)]
-    times: dict[str, float] = {}
     if not todo:
-        return times
+        return
     if config.jobs == 1:
         for stage in todo:
             _stage(stage, progress)
             t = time.perf_counter()
             _do(str(out), config, stage, progress)
-            times[stage] = round(time.perf_counter() - t, 1)
-            _record(out, {stage: times[stage]})
-        return times
+            _record(out, {stage: round(time.perf_counter() - t, 1)})
+        return
     from tqdm import tqdm
 
     # Fresh processes (spawn): a forked one would inherit the renderer's GL context and torch's threads.
@@ -247,17 +242,16 @@ def _run_stages(out: Path, config: RunConfig, progress: bool) -> dict[str, float
                     raise UserError(f"the run's stage '{stage}' failed (exit code {process.exitcode}; its message "
                                     f"is above): delete what it names as corrupt, if anything, then run again to "
                                     f"resume {out}")
-                times[stage] = round(time.perf_counter() - t, 1)
-                _record(out, {stage: times[stage]})
+                seconds = round(time.perf_counter() - t, 1)
+                _record(out, {stage: seconds})
                 bar.update()
-                say(f"[{time.strftime('%H:%M:%S')}] {stage}: done in {times[stage]:.0f} s")
+                say(f"[{time.strftime('%H:%M:%S')}] {stage}: done in {seconds:.0f} s")
     finally:
         for process, _ in running.values():  # on a failure, Ctrl-C or a kill: the others stop too
             process.terminate()
             process.join()
         signal.signal(signal.SIGTERM, terminate)
         bar.close()
-    return times
 
 
 def _stage_process(out: str, config: RunConfig, stage: str) -> None:
