@@ -14,11 +14,11 @@ The gripper acts at the demo's keyframes (the core paper's keyframe supervision)
 of the event's pose in the reference frame, when the policy asks for the event or has stopped closing
 in on it, or once it turns away after coming within KEY_NEAR (or within KEY_REACHED anyway), the
 robot goes onto that pose (to within KEY_ON; to a close, down its approach line) and the gripper
-closes or opens there.  Asked farther away, the event is
-refused, and the rest of the plan, which presupposes it, is dropped.  With ``keyframes=False`` (the
-ablation) the policy's own gripper command decides.  A close goes where a parallel gripper can close
-and the arm can hold (``_keypose``), which may not be the demo's pose; the robot then holds the object
-by that offset, and until it opens the policy sees and moves the taught gripper, the robot's following.
+closes or opens there.  Asked farther away, the event is refused, and the rest of the plan, which
+presupposes it, is dropped.  With ``keyframes=False`` (the ablation) the policy's own gripper command
+decides.  A close goes where a parallel gripper can close and the arm can hold (``_keypose``), which
+may not be the demo's pose; the robot then holds the object by that offset, and until it opens the
+policy sees and moves the taught gripper, the robot's following.
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ KEY_ON = 0.003  # m: on the pose: the gripper acts (a 1 cm miss pinches a grape 
 # STALL_STEPS coarse steps -- is hovering by it (pull-drawer's carry: 7-11 cm over the drawer for 14
 # steps, the open request never coming): the event is due, so the arm goes onto the pose.
 STALL_STEPS, STALL_GAIN = 3, 0.01
-# Come within KEY_NEAR and then turning away (the gap STALL_GAIN over its least) is past its nearest:
-# the event is due there too.  pour-seasoning's full system, 10.5 cm from the container's release, was
+# A policy that came within KEY_NEAR and then turns away (the gap STALL_GAIN over its least) has passed
+# its nearest: the event is due there too.  pour-seasoning's full system, 10.5 cm from the container's release, was
 # 13.4 cm away one coarse step later and went back over the plate, the container never let go.
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose (and as many more to its pre-grasp)
 PRE_GRASP = 0.05  # m: back along the approach from a close's pose, where the arm lines up first
