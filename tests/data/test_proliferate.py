@@ -257,6 +257,26 @@ def test_the_robot_grasp_holds_a_handle_by_the_handle():
     assert abs(grasp[1, 3]) < 0.002 and np.isclose(grasp[2, 3], 0.09 - HANDLE_DEPTH, atol=0.002)
 
 
+def test_the_robot_grasp_squares_its_jaws_to_a_handle_seen_at_an_angle():
+    """A jar's flat tab (8 mm thick, 3 cm long) seen as cameras see it: its two faces, one to the root and
+    the other only near the tip.  A pinch from above whose jaws are 20 deg off the tab would square the
+    tab to the pads as they close, and the jar would turn in the hand by that much: the jaws are turned
+    to close flat on it (the long axis of those points would miss by 6 deg), still across its middle."""
+    from egoshot.data.proliferate import robot_grasp
+
+    rng = np.random.default_rng(0)
+    a, z = rng.uniform(-np.pi, np.pi, 600), rng.uniform(0, 0.08, 600)
+    wall = np.column_stack([0.03 * np.cos(a), 0.03 * np.sin(a), z])
+    near_face = np.column_stack([rng.uniform(-0.06, -0.03, 150), np.full(150, -0.004), rng.uniform(0.025, 0.09, 150)])
+    far_face = np.column_stack([rng.uniform(-0.06, -0.045, 60), np.full(60, 0.004), rng.uniform(0.025, 0.09, 60)])
+    jar = np.concatenate([wall, near_face, far_face]) + rng.normal(0, 0.0005, (810, 3))
+    for off in (-20.0, 20.0):
+        down = geo.axis_angle_to_matrix([0.0, 0.0, np.radians(off)]) @ np.diag([1.0, -1.0, -1.0])
+        grasp = robot_grasp(geo.make_T(down, [-0.045, 0.002, 0.07]), jar)
+        assert np.degrees(np.arccos(abs(grasp[1, 1]))) < 2.0, f"jaws {off} deg off the tab"  # closing along y
+        assert abs(grasp[1, 3]) < 0.002 and -0.06 < grasp[0, 3] < -0.03  # across the tab's middle, on it
+
+
 def test_a_close_on_a_fixed_object_slides_onto_the_fin_it_pinches():
     """A case: a 20 cm lid and, at its front edge, a fin 4 cm long and 1.6 cm thick.  A pinch seen 1.5 cm
     behind the fin's middle and 1.2 cm to its side puts the pads on the lid behind it, and would close

@@ -40,6 +40,7 @@ PAD_LENGTH, JAW_OPENING = 0.045, 0.08  # m: the pads' length back from the finge
 FIXED_REACH = 0.03  # m: how far along the pads' width a close on a fixed object may slide onto what it pinches
 HANDLE_WIDTH = 0.3  # a part under this fraction of a portable object's width across the jaws is a handle
 HANDLE_DEPTH = 0.03  # m: fingertips closing on a handle from above go at least this far under its top
+SQUARE_TURN, SQUARE_REACH, SQUARE_BAND = 35, 0.015, 0.008  # deg, m, m: squaring the jaws to a handle (_square_to)
 PAD_EDGE = 0.005  # m: a part whose points come this near both edges of the pads' width fills them (sampled clouds)
 # s either side of a gripper event: the frames whose mean rotation is the event's keypose's.  A pinch's
 # closing axis comes from two fingertips a centimetre or two apart, so it turns by tens of degrees from
@@ -350,8 +351,39 @@ def _handle(cloud: np.ndarray, key: np.ndarray) -> np.ndarray | None:
             out = key.copy()
             out[:3, 3] += dx * x + 0.5 * (part[:, 1].min() + part[:, 1].max()) * y
             out[2, 3] = max(min(key[2, 3], cloud[pads, 2].max() - HANDLE_DEPTH), cloud[pads, 2].min() + TABLE_GAP)
-            return out
+            return _square_to(out, x, y, cloud)
     return None
+
+
+def _square_to(key: np.ndarray, x: np.ndarray, y: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """``key``, on a handle (level directions: ``x`` the pads' width, ``y`` the closing axis), turned
+    about the vertical so that its pads lie flat on it, and centred across it again.  Closing at an
+    angle to a flat tab squares the tab to the pads: the container turns in the hand by that angle
+    (pour-seasoning: jaws 7-21 deg off the tab, the container 4-21 deg turned once held, then set down
+    that far from upright, and it fell over).  The turn, to a degree within SQUARE_TURN, is the one
+    under which the handle's points -- SQUARE_REACH either side of the pinch along it, SQUARE_BAND
+    across -- bunch up most across it: its faces each fall on one line.  (Their long axis would do if
+    both faces were seen alike; a face seen to the root and the other only at the tip tilt it.)"""
+    offset = cloud - key[:3, 3]
+    best, best_score = 0.0, 0.0
+    for turn in np.radians(np.arange(-SQUARE_TURN, SQUARE_TURN + 0.5, 1.0)):
+        along = offset @ (np.cos(turn) * x + np.sin(turn) * y)
+        across = offset @ (np.cos(turn) * y - np.sin(turn) * x)
+        part = across[(np.abs(along) < SQUARE_REACH) & (np.abs(across) < SQUARE_BAND)]
+        if len(part) < 5:
+            continue
+        counts, _ = np.histogram(part, bins=int(round(2 * SQUARE_BAND / 0.001)), range=(-SQUARE_BAND, SQUARE_BAND))
+        score = float(np.sum(counts.astype(float) ** 2)) / len(part) ** 2
+        if score > best_score + 1e-12 or (abs(score - best_score) <= 1e-12 and abs(turn) < abs(best)):
+            best, best_score = float(turn), score
+    out = key.copy()
+    out[:3, :3] = geo.axis_angle_to_matrix(best * np.cross(x, y)) @ key[:3, :3]  # x toward y: about the vertical
+    x, y = np.cos(best) * x + np.sin(best) * y, np.cos(best) * y - np.sin(best) * x
+    across = offset @ y
+    between = across[(np.abs(offset @ x) < FINGER_HALF_WIDTH) & (np.abs(across) < SQUARE_BAND)]
+    if len(between):
+        out[:3, 3] += 0.5 * (between.min() + between.max()) * y
+    return out
 
 
 def fixed_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
