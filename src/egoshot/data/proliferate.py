@@ -358,9 +358,9 @@ def _handle(cloud: np.ndarray, key: np.ndarray) -> np.ndarray | None:
 def _square_to(key: np.ndarray, x: np.ndarray, y: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     """``key``, on a handle (level directions: ``x`` the pads' width, ``y`` the closing axis), turned
     about the vertical so that its pads lie flat on it, and centred across it again.  Closing at an
-    angle to a flat tab squares the tab to the pads: the container turns in the hand by that angle
-    (pour-seasoning: jaws 7-21 deg off the tab, the container 4-21 deg turned once held, then set down
-    that far from upright, and it fell over).  The turn, to a degree within SQUARE_TURN, is the one
+    angle to a flat tab squares the tab to the pads, and the container turns in the hand by as much
+    (pour-seasoning, 8 trials: jaws 7-21 deg off the tab, the container then 4-27 deg turned in the
+    hand, one 57; set down that far from upright, it fell over).  The turn, to a degree within SQUARE_TURN, is the one
     under which the handle's points -- SQUARE_REACH either side of the pinch along it, SQUARE_BAND
     across -- bunch up most across it: its faces each fall on one line.  (Their long axis would do if
     both faces were seen alike; a face seen to the root and the other only at the tip tilt it.)"""
