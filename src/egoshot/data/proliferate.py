@@ -287,7 +287,8 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     hand is seen, not measured), and a hand is not a gripper.  A hand's pinch may roll, but jaws
     closing on a standing object must close level: the closing axis (y) is put in the table plane, the
     approach kept.  A handle near the hand's place (``_handle``: pour-seasoning's tab) is gripped, the
-    jaws centred across it, from above at least HANDLE_DEPTH under its top: across the container's
+    jaws centred across it and turned to lie flat on it (``_square_to``), from above at least
+    HANDLE_DEPTH under its top: across the container's
     middle the pads met a round wall, which turned in them by 20-60 deg as it was carried.  Otherwise
     the pads must cover the object's middle, or the pinch squeezes it out instead of lifting it: from
     above, the fingertips (the ee point) go ``TIP_BELOW`` under the middle (never closer than
@@ -360,10 +361,11 @@ def _square_to(key: np.ndarray, x: np.ndarray, y: np.ndarray, cloud: np.ndarray)
     about the vertical so that its pads lie flat on it, and centred across it again.  Closing at an
     angle to a flat tab squares the tab to the pads, and the container turns in the hand by as much
     (pour-seasoning, 8 trials: jaws 7-21 deg off the tab, the container then 4-27 deg turned in the
-    hand, one 57; set down that far from upright, it fell over).  The turn, to a degree within SQUARE_TURN, is the one
-    under which the handle's points -- SQUARE_REACH either side of the pinch along it, SQUARE_BAND
-    across -- bunch up most across it: its faces each fall on one line.  (Their long axis would do if
-    both faces were seen alike; a face seen to the root and the other only at the tip tilt it.)"""
+    hand, one 57; set down that far from upright, it fell over).  The turn, to a degree within
+    SQUARE_TURN, is the one under which the handle's points -- SQUARE_REACH either side of the pinch
+    along it, SQUARE_BAND across -- bunch up most across it (in 1 mm bins): each of its faces falls on
+    one line.  (Their long axis would do if both faces were seen alike; a face seen to the root and the
+    other only at the tip tilt it.)"""
     offset = cloud - key[:3, 3]
     best, best_score = 0.0, 0.0
     for turn in np.radians(np.arange(-SQUARE_TURN, SQUARE_TURN + 0.5, 1.0)):
@@ -372,7 +374,7 @@ def _square_to(key: np.ndarray, x: np.ndarray, y: np.ndarray, cloud: np.ndarray)
         part = across[(np.abs(along) < SQUARE_REACH) & (np.abs(across) < SQUARE_BAND)]
         if len(part) < 5:
             continue
-        counts, _ = np.histogram(part, bins=int(round(2 * SQUARE_BAND / 0.001)), range=(-SQUARE_BAND, SQUARE_BAND))
+        counts, _ = np.histogram(part, bins=int(round(2 * SQUARE_BAND * 1000)), range=(-SQUARE_BAND, SQUARE_BAND))
         score = float(np.sum(counts.astype(float) ** 2)) / len(part) ** 2
         if score > best_score + 1e-12 or (abs(score - best_score) <= 1e-12 and abs(turn) < abs(best)):
             best, best_score = float(turn), score
