@@ -367,16 +367,17 @@ def _square_to(key: np.ndarray, x: np.ndarray, y: np.ndarray, cloud: np.ndarray)
     one line.  (Their long axis would do if both faces were seen alike; a face seen to the root and the
     other only at the tip tilt it.)"""
     offset = cloud - key[:3, 3]
+    turns = np.radians(np.arange(-SQUARE_TURN, SQUARE_TURN + 0.5, 1.0))
     best, best_score = 0.0, 0.0
-    for turn in np.radians(np.arange(-SQUARE_TURN, SQUARE_TURN + 0.5, 1.0)):
+    for turn in turns[np.argsort(np.abs(turns), kind="stable")]:  # on a tie, the least turn
         along = offset @ (np.cos(turn) * x + np.sin(turn) * y)
         across = offset @ (np.cos(turn) * y - np.sin(turn) * x)
         part = across[(np.abs(along) < SQUARE_REACH) & (np.abs(across) < SQUARE_BAND)]
         if len(part) < 5:
             continue
         counts, _ = np.histogram(part, bins=int(round(2 * SQUARE_BAND * 1000)), range=(-SQUARE_BAND, SQUARE_BAND))
-        score = float(np.sum(counts.astype(float) ** 2)) / len(part) ** 2
-        if score > best_score + 1e-12 or (abs(score - best_score) <= 1e-12 and abs(turn) < abs(best)):
+        score = np.sum(counts ** 2) / len(part) ** 2
+        if score > best_score:
             best, best_score = float(turn), score
     out = key.copy()
     out[:3, :3] = geo.axis_angle_to_matrix(best * np.cross(x, y)) @ key[:3, :3]  # x toward y: about the vertical
