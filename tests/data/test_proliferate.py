@@ -277,6 +277,36 @@ def test_the_robot_grasp_squares_its_jaws_to_a_handle_seen_at_an_angle():
         assert abs(grasp[1, 3]) < 0.002 and -0.06 < grasp[0, 3] < -0.03  # across the tab's middle, on it
 
 
+def test_the_robot_grasp_turns_jaws_that_could_not_close_across_a_long_object():
+    """A game controller (8 x 4.4 x 2.4 cm, two grips out of one long side) pinched from above as a round
+    part was, its closing axis 14 deg off the controller's length and the pinch on a grip: 10 cm lie
+    across the jaws, which open 8.  The jaws are turned about the vertical to close across its width, and
+    centred on it.  A pinch that fits keeps its turn, and so does every pinch of a round part."""
+    from egoshot.data.proliferate import JAW_OPENING, robot_grasp
+
+    rng = np.random.default_rng(0)
+    box = rng.uniform([-0.04, -0.022, 0.0], [0.04, 0.022, 0.024], (3000, 3))
+    t = rng.uniform(0, 1, 400)
+    ends = np.where(rng.uniform(size=400) < 0.5, 1.0, -1.0)
+    axis = np.column_stack([ends * (0.035 + 0.007 * t), -0.005 - 0.023 * t, np.full(400, 0.012)])
+    grips = axis + rng.normal(0, 0.006, (400, 3))
+    controller = np.concatenate([box, grips])
+    down = np.diag([1.0, -1.0, -1.0])  # from above, closing along y
+    along = geo.axis_angle_to_matrix([0.0, 0.0, np.radians(90 - 14)]) @ down  # closing 14 deg off x
+    grasp = robot_grasp(geo.make_T(along, [-0.034, -0.017, 0.02]), controller)
+    assert np.degrees(np.arccos(abs(grasp[1, 1]))) < 45, "the jaws still close along the controller"
+    local = (controller - grasp[:3, 3]) @ grasp[:3, :3]
+    between = local[np.abs(local[:, 0]) < 0.01, 1]
+    assert np.ptp(between) < JAW_OPENING - 0.01 and abs(between.min() + between.max()) < 0.01
+    across = geo.axis_angle_to_matrix([0.0, 0.0, np.radians(20)]) @ down  # closing 20 deg off its width
+    assert np.allclose(robot_grasp(geo.make_T(across, [0.0, 0.0, 0.02]), controller)[:3, :3], across)
+    a = rng.uniform(-np.pi, np.pi, 800)
+    part = np.column_stack([0.02 * np.cos(a), 0.02 * np.sin(a), rng.uniform(0, 0.05, 800)])
+    for turn in (0.0, 40.0, 80.0):
+        R = geo.axis_angle_to_matrix([0.0, 0.0, np.radians(turn)]) @ down
+        assert np.allclose(robot_grasp(geo.make_T(R, [0.005, 0.0, 0.04]), part)[:3, :3], R)
+
+
 def test_a_close_on_a_fixed_object_slides_onto_the_fin_it_pinches():
     """A case: a 20 cm lid and, at its front edge, a fin 4 cm long and 1.6 cm thick.  A pinch seen 1.5 cm
     behind the fin's middle and 1.2 cm to its side puts the pads on the lid behind it, and would close

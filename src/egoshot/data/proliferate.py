@@ -41,6 +41,7 @@ FIXED_REACH = 0.03  # m: how far along the pads' width a close on a fixed object
 HANDLE_WIDTH = 0.3  # a part under this fraction of a portable object's width across the jaws is a handle
 HANDLE_DEPTH = 0.03  # m: fingertips closing on a handle from above go at least this far under its top
 SQUARE_TURN, SQUARE_REACH, SQUARE_BAND = 35, 0.015, 0.008  # deg, m, m: squaring the jaws to a handle (_square_to)
+JAW_CLEARANCE = 0.005  # m: each side, between the open jaws and what they close across (_across_narrow)
 PAD_EDGE = 0.005  # m: a part whose points come this near both edges of the pads' width fills them (sampled clouds)
 # s either side of a gripper event: the frames whose mean rotation is the event's keypose's.  A pinch's
 # closing axis comes from two fingertips a centimetre or two apart, so it turns by tens of degrees from
@@ -308,6 +309,7 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
         z = key[:3, 2] - (key[:3, 2] @ y) * y
         z /= np.linalg.norm(z)
         key[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    key = _across_narrow(key, cloud)
     from_above = key[2, 2] < -np.cos(np.radians(45))
     handle = _handle(cloud, key) if from_above else None
     if handle is not None:
@@ -327,6 +329,33 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     dy = 0.5 * (between[:, 1].min() + between[:, 1].max()) if len(between) else 0.0
     key[:2, 3] += (dx * key[:3, 0] + dy * key[:3, 1])[:2]  # across the object, at the height set above
     return key
+
+
+def _across_narrow(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """``key`` (its jaws level), on a portable object (``cloud``), turned about the vertical where the jaws
+    could not close across it: what lies between the pads at the object's middle is wider than the jaws
+    open (less JAW_CLEARANCE either side).  Then the turn (to a degree, up to a quarter turn either way) is
+    the least one within JAW_CLEARANCE of the narrowest there.  A grasp taught on a round part carries
+    its turn to a long one (open-box's controller, 8 x 4.4 cm and its grips: where the demo's turn put
+    the closing axis within 25 deg of its length, 10 cm of it lay across the jaws, and the fingers came
+    down on its ends or on a grip in 3 of 3 such trials).  An object that fits keeps the hand's turn."""
+    def across(R: np.ndarray) -> float:
+        local = (cloud - key[:3, 3]) @ R
+        x_lo, x_hi = np.percentile(local[:, 0], [2, 98])  # a stray point is no edge
+        band = local[np.abs(local[:, 0] - 0.5 * (x_lo + x_hi)) < FINGER_HALF_WIDTH, 1]
+        return float(np.subtract(*np.percentile(band, [98, 2]))) if len(band) >= 5 else np.inf
+
+    if across(key[:3, :3]) <= JAW_OPENING - 2 * JAW_CLEARANCE:
+        return key
+    turns = np.radians(np.arange(-90, 91, 1.0))
+    turns = turns[np.argsort(np.abs(turns), kind="stable")]
+    turned = [geo.axis_angle_to_matrix([0.0, 0.0, t]) @ key[:3, :3] for t in turns]
+    widths = np.array([across(R) for R in turned])
+    if not np.isfinite(widths.min()):
+        return key
+    out = key.copy()
+    out[:3, :3] = turned[int(np.argmax(widths <= widths.min() + JAW_CLEARANCE))]
+    return out
 
 
 def _handle(cloud: np.ndarray, key: np.ndarray) -> np.ndarray | None:
