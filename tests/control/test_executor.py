@@ -145,6 +145,7 @@ def test_fine_offsets_stay_inside_the_sphere_around_the_coarse_target(grape_env,
     ex = CoarseExecutor(_tiny_bundle(pick_and_place_demo), fine=Wild())
     sent = []
     ex.reset(grape_env)
+    ex._key_in_reach = lambda: ex.target[:3, 3]  # as if by a keypose: where the fine offsets apply
     real = ex.guard.command
     ex.guard.command = lambda T, target, g: (sent.append((target.copy(), ex.target.copy())), real(T, target, g))[1]
     for _ in range(2 * ex.ticks_per_step):

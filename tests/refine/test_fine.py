@@ -35,9 +35,10 @@ def test_fine_env_follows_the_gym_api_and_pays_the_formula(world):
     for action in (np.zeros(3, np.float32), np.array([0.5, -0.2, 0.3], np.float32)):
         p0 = env.ee_T()[:3, 3].copy()
         obs, r, terminated, truncated, _ = fine.step(action)
-        # Paid at the position the step sends the arm to: the coarse target moved by the fine action.
+        # Paid at the position the step sends the arm to: the coarse target, moved by the fine action
+        # where the sphere reaches the keypose.
         p_next = ex.commanded[:3, 3]
-        offset = ex.T_world[ex.reference][:3, :3] @ into_sphere(action)
+        offset = ex.T_world[ex.reference][:3, :3] @ into_sphere(action) if ex._key_in_reach() is not None else 0.0
         assert np.allclose(p_next, ex.target[:3, 3] + offset)
         assert r == fine_reward(p_next, ex.p_target(), p_next - p0, ex.coarse_direction, fine.reward)
     # The target sits where the observation says, in the reference object's frame, in sphere radii.
@@ -56,6 +57,21 @@ def test_the_fine_target_is_the_keypose_where_the_sphere_reaches_it_else_the_coa
         assert np.allclose(ex.p_target(), key[:3, 3] if reached else ex.target[:3, 3])
     ex.phase = ex.bundle.n_events  # after the last event: the coarse target
     assert np.allclose(ex.p_target(), ex.target[:3, 3])
+
+
+def test_the_fine_offset_moves_the_coarse_target_only_where_the_sphere_reaches_the_keypose(world):
+    env, ex = world
+    obs, _ = env.reset(seed=5)
+    ex.reset(env)
+    key = ex.T_world[ex.reference] @ ex._keypose()
+    offset = np.array([0.0, 0.0, 0.02])
+    for off, reached in ((0.03, True), (0.08, False)):
+        ex.target = key.copy()
+        ex.target[:3, 3] += [0.0, off, 0.0]
+        ex.tick = 1  # between coarse steps: the coarse target stays
+        ex.act(obs, offset=offset)
+        moved = ex.T_world[ex.reference][:3, :3] @ offset if reached else np.zeros(3)
+        assert np.allclose(ex.commanded[:3, 3], ex.target[:3, 3] + moved)
 
 
 def test_sac_trains_and_round_trips(world, tmp_path):

@@ -311,11 +311,16 @@ class CoarseExecutor:
         last event too).  A keypose farther off is the plan's to reach, along its own path: pulled
         straight toward the next keypose from anywhere, classical fine control got pull-drawer's
         fingers away from the drawer in 1 of the 9 trials that pulled it (0.00 success, 10 trials)."""
-        coarse = self.target[:3, 3].copy()
+        key = self._key_in_reach()
+        return self.target[:3, 3].copy() if key is None else key
+
+    def _key_in_reach(self) -> np.ndarray | None:
+        """The next event's keypose (world position) if it lies within the fine action's sphere around the
+        coarse target, else None."""
         if self.phase >= self.bundle.n_events:
-            return coarse
+            return None
         key = (self.T_world[self.reference] @ self._keypose())[:3, 3]
-        return key if np.linalg.norm(key - coarse) <= SPHERE else coarse
+        return key if np.linalg.norm(key - self.target[:3, 3]) <= SPHERE else None
 
     def fine_observation(self) -> np.ndarray:
         return fine_observation(self.T_world[self.reference][:3, :3], self.env.ee_T()[:3, 3], self.target[:3, 3],
@@ -325,14 +330,15 @@ class CoarseExecutor:
     def act(self, obs: dict, offset: np.ndarray | None = None) -> np.ndarray:
         """The arm's action this control step.  Every ``ticks_per_step`` steps the coarse step plans a
         target; in between, the fine controller (or ``offset``, in the reference frame, inside the
-        sphere) moves it, except while the gripper acts on a keyframe's pose, which is exact."""
+        sphere) moves it where it has a target of its own (the next keypose within its sphere:
+        ``p_target``), except while the gripper acts on a keyframe's pose, which is exact."""
         if self.tick % self.ticks_per_step == 0:
             self._next_target()
             self.coarse_direction = self.target[:3, 3] - self.env.ee_T()[:3, 3]
         target = self.target
         if offset is None and self.fine is not None:
             offset = self.fine.offset(self.fine_observation())
-        if offset is not None and not (self.servo or self.still):
+        if offset is not None and not (self.servo or self.still) and self._key_in_reach() is not None:
             target = self.target.copy()
             target[:3, 3] += self.T_world[self.reference][:3, :3] @ offset
         self.tick += 1

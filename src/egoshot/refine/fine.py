@@ -4,8 +4,10 @@ moves the coarse target by an offset inside a 5 cm sphere, toward the target key
 **p_target**, which the paper leaves open, is the demo's next gripper-event pose (the keypose the
 coarse executor would go onto), mapped into the world through the current reference object's observed
 pose, where the sphere reaches it (within SPHERE of the coarse target); elsewhere, and after the
-last event, it is the coarse target itself (the fine controller then only tracks the coarse plan:
-``CoarseExecutor.p_target``).  The fine controller sees, in the reference object's
+last event, it is the coarse target itself (``CoarseExecutor.p_target``), the best offset there is
+none, and the executor applies none: a learnt policy's offsets there are noise (open-box, 40 trials
+on one bundle: 28 successes with them, 31 without them, 32 with no fine control at all; the lid's fin
+pulled out of the pads mid-arc).  The fine controller sees, in the reference object's
 frame: the target keypose and the coarse target relative to the end effector, the gripper command,
 the task's progress and how far into the coarse step it is.  Its action, in [-1, 1]^3, becomes an
 offset in the sphere (``into_sphere``), in the reference frame, added to the coarse target
