@@ -337,8 +337,8 @@ def _across_narrow(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     open (less JAW_CLEARANCE either side).  Then the turn (to a degree, up to a quarter turn either way) is
     the least one within JAW_CLEARANCE of the narrowest there.  A grasp taught on a round part carries
     its turn to a long one (open-box's controller, 8 x 4.4 cm and its grips: where the demo's turn put
-    the closing axis within 25 deg of its length, 10 cm of it lay across the jaws, and the fingers came
-    down on its ends or on a grip in 3 of 3 such trials).  An object that fits keeps the hand's turn."""
+    the closing axis within 25 deg of its length, 10 cm of it lay across the jaws, and the grab missed
+    in 3 of 3 such trials, the fingers on its top or on a grip).  An object that fits keeps the hand's turn."""
     def across(R: np.ndarray) -> float:
         local = (cloud - key[:3, 3]) @ R
         x_lo, x_hi = np.percentile(local[:, 0], [2, 98])  # a stray point is no edge
