@@ -347,15 +347,19 @@ def _across_narrow(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
 
     if across(key[:3, :3]) <= JAW_OPENING - 2 * JAW_CLEARANCE:
         return key
-    turns = np.radians(np.arange(-90, 91, 1.0))
-    turns = turns[np.argsort(np.abs(turns), kind="stable")]
-    turned = [geo.axis_angle_to_matrix([0.0, 0.0, t]) @ key[:3, :3] for t in turns]
+    turned = [geo.axis_angle_to_matrix([0.0, 0.0, t]) @ key[:3, :3] for t in _turns_least_first(90)]
     widths = np.array([across(R) for R in turned])
     if not np.isfinite(widths.min()):
         return key
     out = key.copy()
     out[:3, :3] = turned[int(np.argmax(widths <= widths.min() + JAW_CLEARANCE))]
     return out
+
+
+def _turns_least_first(most: int) -> np.ndarray:
+    """Turns (rad) of whole degrees up to ``most`` either way, the least first (minus before plus)."""
+    turns = np.radians(np.arange(-most, most + 1, 1.0))
+    return turns[np.argsort(np.abs(turns), kind="stable")]
 
 
 def _handle(cloud: np.ndarray, key: np.ndarray) -> np.ndarray | None:
@@ -396,9 +400,8 @@ def _square_to(key: np.ndarray, x: np.ndarray, y: np.ndarray, cloud: np.ndarray)
     one line.  (Their long axis would do if both faces were seen alike; a face seen to the root and the
     other only at the tip tilt it.)"""
     offset = cloud - key[:3, 3]
-    turns = np.radians(np.arange(-SQUARE_TURN, SQUARE_TURN + 0.5, 1.0))
     best, best_score = 0.0, 0.0
-    for turn in turns[np.argsort(np.abs(turns), kind="stable")]:  # on a tie, the least turn
+    for turn in _turns_least_first(SQUARE_TURN):  # on a tie, the least turn
         along = offset @ (np.cos(turn) * x + np.sin(turn) * y)
         across = offset @ (np.cos(turn) * y - np.sin(turn) * x)
         part = across[(np.abs(along) < SQUARE_REACH) & (np.abs(across) < SQUARE_BAND)]
