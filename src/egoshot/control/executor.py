@@ -336,11 +336,12 @@ class CoarseExecutor:
             self._next_target()
             self.coarse_direction = self.target[:3, 3] - self.env.ee_T()[:3, 3]
         target = self.target
-        if offset is None and self.fine is not None:
-            offset = self.fine.offset(self.fine_observation())
-        if offset is not None and not (self.servo or self.still) and self._key_in_reach() is not None:
-            target = self.target.copy()
-            target[:3, 3] += self.T_world[self.reference][:3, :3] @ offset
+        if not (self.servo or self.still) and self._key_in_reach() is not None:
+            if offset is None and self.fine is not None:  # asked only where its offset is applied
+                offset = self.fine.offset(self.fine_observation())
+            if offset is not None:
+                target = self.target.copy()
+                target[:3, 3] += self.T_world[self.reference][:3, :3] @ offset
         self.tick += 1
         self.commanded = target  # where this control step sends the arm: the fine reward's p_t
         return self.guard.command(self.env.ee_T(), target, float(self.closed))
