@@ -8,6 +8,7 @@ from egoshot.control.executor import CoarseExecutor
 from egoshot.policies.bundle import Bundle
 from egoshot.policies.diffusion.configuration import DiffusionConfig
 from egoshot.policies.diffusion.modeling import DiffusionPolicy
+from egoshot.policies.keypose import KeyposePolicy
 from egoshot.refine.fine import OBS_DIM, FineConfig, FineController, FineEnv, train_fine
 from egoshot.refine.reward import SPHERE, fine_reward, into_sphere
 from egoshot.sim import make
@@ -27,23 +28,42 @@ def world(pick_and_place_demo):
     env.close()
 
 
-def test_fine_env_follows_the_gym_api_and_pays_the_formula(world):
+def test_fine_env_asks_only_where_its_offset_applies_and_pays_the_formula(world):
     env, ex = world
-    fine = FineEnv(env, ex)
+    ex = CoarseExecutor(ex.bundle, policy=KeyposePolicy(ex.bundle))  # classical control: it nears the keyposes
+    fine = FineEnv(env, ex, budget=2000)
     obs, _ = fine.reset(seed=5)
     assert obs.shape == (OBS_DIM,) and fine.observation_space.contains(obs)
-    for action in (np.zeros(3, np.float32), np.array([0.5, -0.2, 0.3], np.float32)):
+    asked = checked = 0
+    while asked < 6 and not fine.spent:
+        assert ex.fine_applies()  # every step it is asked for moves the coarse target
+        before, action = fine.control_steps, np.array([0.5, -0.2, 0.3], np.float32) * (asked % 2)
         p0 = env.ee_T()[:3, 3].copy()
+        target = ex.target[:3, 3].copy()
         obs, r, terminated, truncated, _ = fine.step(action)
-        # Paid at the position the step sends the arm to: the coarse target, moved by the fine action
-        # where the sphere reaches the keypose.
-        p_next = ex.commanded[:3, 3]
-        offset = ex.T_world[ex.reference][:3, :3] @ into_sphere(action) if ex._key_in_reach() is not None else 0.0
-        assert np.allclose(p_next, ex.target[:3, 3] + offset)
-        assert r == fine_reward(p_next, ex.p_target(), p_next - p0, ex.coarse_direction, fine.reward)
+        asked += 1
+        # Paid at the position the step sends the arm to: the coarse target, moved by the fine action.
+        if fine.control_steps == before + 1:  # the next step is its own again: ``commanded`` is still this one's
+            p_next = ex.commanded[:3, 3]
+            checked += 1
+            assert np.allclose(p_next, target + ex.T_world[ex.reference][:3, :3] @ into_sphere(action))
+            assert r == fine_reward(p_next, ex.p_target(), p_next - p0, ex.coarse_direction, fine.reward)
+        if terminated or truncated:
+            fine.reset()
+    assert asked == 6 and fine.fine_steps == 6 and checked
+    assert fine.control_steps > fine.fine_steps  # the coarse steps between ran without it
     # The target sits where the observation says, in the reference object's frame, in sphere radii.
     R = ex.T_world[ex.reference][:3, :3]
     assert np.allclose(R @ obs[:3] * SPHERE, ex.p_target() - env.ee_T()[:3, 3], atol=1e-5)
+
+
+def test_fine_env_ends_its_search_when_the_budget_is_spent(world):
+    env, ex = world  # an untrained policy: it never nears a keypose
+    fine = FineEnv(env, ex, budget=150)
+    fine.reset(seed=5)
+    assert fine.spent and fine.fine_steps == 0
+    _, r, terminated, truncated, _ = fine.step(np.zeros(3, np.float32))
+    assert truncated and not terminated and r == 0.0 and fine.control_steps == 150
 
 
 def test_the_fine_target_is_the_keypose_where_the_sphere_reaches_it_else_the_coarse_target(world):

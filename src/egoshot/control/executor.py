@@ -131,7 +131,7 @@ class CoarseExecutor:
         self._locate(env)
         self.episodes = getattr(self, "episodes", -1) + 1
         self.generator = torch.Generator().manual_seed(self.seed + self.episodes)  # each episode its own noise
-        self.tick = 0
+        self.tick, self._planned = 0, -1
         self._first_phase()
         self.target = self.commanded = env.ee_T()
         self.coarse_direction = np.zeros(3)  # this coarse step's move (world), for the fine reward
@@ -327,16 +327,27 @@ class CoarseExecutor:
                                 self.p_target(), self.closed, self.phase / max(1, self.bundle.n_events),
                                 (self.tick % self.ticks_per_step) / self.ticks_per_step)
 
-    def act(self, obs: dict, offset: np.ndarray | None = None) -> np.ndarray:
-        """The arm's action this control step.  Every ``ticks_per_step`` steps the coarse step plans a
-        target; in between, the fine controller (or ``offset``, in the reference frame, inside the
-        sphere) moves it where it has a target of its own (the next keypose within its sphere:
-        ``p_target``), except while the gripper acts on a keyframe's pose, which is exact."""
-        if self.tick % self.ticks_per_step == 0:
+    def begin_step(self) -> None:
+        """This control step's coarse part: every ``ticks_per_step`` steps the coarse step plans a target
+        (once per step, however often it is called: ``FineEnv`` asks before ``act`` does)."""
+        if self.tick % self.ticks_per_step == 0 and self._planned != self.tick:
+            self._planned = self.tick
             self._next_target()
             self.coarse_direction = self.target[:3, 3] - self.env.ee_T()[:3, 3]
+
+    def fine_applies(self) -> bool:
+        """Whether this control step's fine offset moves the coarse target (after ``begin_step``): where
+        the fine controller has a target of its own (the next keypose within its sphere: ``p_target``),
+        except while the gripper acts on a keyframe's pose, which is exact."""
+        return not (self.servo or self.still) and self._key_in_reach() is not None
+
+    def act(self, obs: dict, offset: np.ndarray | None = None) -> np.ndarray:
+        """The arm's action this control step: the coarse target (``begin_step``), moved where
+        ``fine_applies`` by the fine controller's offset (or ``offset``, in the reference frame, inside
+        the sphere)."""
+        self.begin_step()
         target = self.target
-        if not (self.servo or self.still) and self._key_in_reach() is not None:
+        if self.fine_applies():
             if offset is None and self.fine is not None:  # asked only where its offset is applied
                 offset = self.fine.offset(self.fine_observation())
             if offset is not None:

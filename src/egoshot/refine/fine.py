@@ -45,8 +45,8 @@ def fine_observation(R_ref: np.ndarray, p_ee: np.ndarray, p_coarse: np.ndarray, 
 
 @dataclass(frozen=True)
 class FineConfig:
-    steps: int = 20_000  # environment steps of SAC training
-    learning_starts: int = 1_000
+    steps: int = 20_000  # control steps of SAC training (FineEnv's control_steps)
+    learning_starts: int = 100  # of its own steps (a few per episode: FineEnv)
     batch_size: int = 128
     buffer_size: int = 50_000
     learning_rate: float = 1e-3
@@ -60,27 +60,64 @@ class FineConfig:
 
 class FineEnv(gym.Env):
     """The robot world seen by the fine policy: ``task_env`` (a TaskEnv) driven by ``executor`` (a
-    CoarseExecutor), whose coarse target each action offsets.  One step = one control step."""
+    CoarseExecutor), whose coarse target each action offsets.  The policy is asked only at the control
+    steps where its offset is applied (``CoarseExecutor.fine_applies``: the next keypose within the
+    sphere, 1.3 % of pour-seasoning's steps); the steps in between run on the coarse target alone, as
+    in evaluation, so every transition SAC learns from is one its action made.  ``control_steps``
+    counts all of them, ``fine_steps`` its own; after ``budget`` control steps the episode in progress
+    ends (a coarse policy that never nears a keypose would otherwise keep ``reset`` searching)."""
 
     metadata = {"render_modes": []}
 
-    def __init__(self, task_env, executor, reward: RewardConfig = RewardConfig()):
-        self.env, self.executor, self.reward = task_env, executor, reward
+    def __init__(self, task_env, executor, reward: RewardConfig = RewardConfig(), budget: int | None = None):
+        self.env, self.executor, self.reward, self.budget = task_env, executor, reward, budget
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+        self.control_steps = self.fine_steps = 0
+
+    @property
+    def spent(self) -> bool:
+        return self.budget is not None and self.control_steps >= self.budget
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.task_obs, info = self.env.reset(seed=seed, options=options)
-        self.executor.reset(self.env)
-        return self.executor.fine_observation(), info
+        while True:
+            self.task_obs, info = self.env.reset(seed=seed, options=options)
+            seed = None  # another try goes on from the env's generator
+            self.executor.reset(self.env)
+            if self._coarse_until_fine() is None or self.spent:
+                return self.executor.fine_observation(), info
+
+    def _coarse_until_fine(self) -> tuple | None:
+        """Control steps on the coarse target alone up to the next one the fine policy acts in; the
+        episode's end (terminated, truncated, info) if it, the budget's or the last event comes first,
+        else None: after the last event there is no keypose left to offset toward, so the rest of the
+        episode has no step for the fine policy."""
+        info = {}
+        while True:
+            self.executor.begin_step()
+            if self.executor.fine_applies():
+                return None
+            if self.executor.phase >= self.executor.bundle.n_events:
+                return False, True, info
+            self.task_obs, _, terminated, truncated, info = self.env.step(self.executor.act(self.task_obs))
+            self.control_steps += 1
+            if terminated or truncated or self.spent:
+                return terminated, truncated or not terminated, info
 
     def step(self, action):
+        if self.spent:  # the budget ran out in ``reset``: nothing left to do
+            return self.executor.fine_observation(), 0.0, False, True, {}
         p0 = self.env.ee_T()[:3, 3].copy()
         arm = self.executor.act(self.task_obs, offset=into_sphere(action))
         p_next, coarse = self.executor.commanded[:3, 3].copy(), self.executor.coarse_direction.copy()
         self.task_obs, _, terminated, truncated, info = self.env.step(arm)
+        self.control_steps += 1
+        self.fine_steps += 1
         r = fine_reward(p_next, self.executor.p_target(), p_next - p0, coarse, self.reward)
+        end = None if terminated or truncated else self._coarse_until_fine()
+        if end is not None:
+            terminated, truncated, info = end
         return self.executor.fine_observation(), r, terminated, truncated, info
 
 
@@ -130,36 +167,39 @@ class ProportionalFine:
 
 
 def train_fine(task_env, executor, config: FineConfig = FineConfig(), progress: bool = False) -> FineController:
-    """SAC on ``FineEnv(task_env, executor)``; the task's episodes start at seed ``config.train_seed``."""
+    """SAC on ``FineEnv(task_env, executor)`` for ``config.steps`` control steps (its own, where it acts,
+    and the coarse ones between); the task's episodes start at seed ``config.train_seed``."""
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.logger import Logger
 
-    env = FineEnv(task_env, executor, config.reward)
+    env = FineEnv(task_env, executor, config.reward, budget=config.steps)
     env.reset(seed=config.train_seed)
     torch.manual_seed(config.seed)
     model = SAC("MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
                 learning_starts=config.learning_starts, batch_size=config.batch_size, gamma=config.gamma,
                 policy_kwargs={"net_arch": list(config.net_arch)}, seed=config.seed, device="cpu", verbose=0)
     model.set_logger(Logger(folder=None, output_formats=[]))  # its default leaves an SB3-<time> folder in /tmp
-    model.learn(total_timesteps=config.steps, callback=_progress(config.steps) if progress else None)
+    # Its own steps are fewer than the control steps: the budget ends the learning (total_timesteps only bounds it).
+    model.learn(total_timesteps=config.steps, callback=_budget(env, config.steps, progress))
     return FineController(model, config)
 
 
-def _progress(total: int):
-    """A tqdm bar over SAC's environment steps (stable-baselines3's own needs ``rich``)."""
+def _budget(env: FineEnv, steps: int, progress: bool):
+    """Stops SAC once ``env`` has run ``steps`` control steps, with a tqdm bar over them if ``progress``
+    (stable-baselines3's own bar needs ``rich``)."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
-    class Bar(BaseCallback):
+    class Budget(BaseCallback):
         def _on_training_start(self) -> None:
-            self.bar = tqdm(total=total, desc="SAC", unit="step", leave=False)
+            self.bar = tqdm(total=steps, desc="SAC", unit="step", leave=False, disable=not progress)
 
         def _on_step(self) -> bool:
-            self.bar.update(1)
-            return True
+            self.bar.update(min(env.control_steps, steps) - self.bar.n)
+            return env.control_steps < steps
 
         def _on_training_end(self) -> None:
             self.bar.close()
 
-    return Bar()
+    return Budget()
