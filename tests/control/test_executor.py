@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from egoshot import geometry as geo
-from egoshot.control.executor import (JOINT_MARGIN, KEY_NEAR, KEY_ON, PRE_GRASP, STALL_GAIN, STALL_STEPS,
+from egoshot.control.executor import (JOINT_MARGIN, KEY_NEAR, KEY_ON, PRE_GRASP, SETTLE, STALL_GAIN, STALL_STEPS,
                                       CoarseExecutor, _floor, observe_objects)
 from egoshot.perception.registration import register_upright
 from egoshot.policies.bundle import Bundle
@@ -129,6 +129,29 @@ def test_executor_reads_no_privileged_state(grape_env, pick_and_place_demo, monk
     assert set(ex.T_world) == {"cube", "box"}
 
 
+def test_a_trial_plays_the_same_whichever_trials_ran_before_it(pick_and_place_demo, monkeypatch):
+    """The policy's noise comes from the trial's seed, so an evaluation in parts (``egoshot run``, one per
+    core) gives what one in one go does."""
+    from egoshot.evaluation import rollout
+
+    env = make("scale-grape", robot="panda")
+    monkeypatch.setattr(env.task, "max_steps", 25)  # a few coarse steps: enough to differ
+    bundle = _tiny_bundle(pick_and_place_demo)
+
+    def path(executor, seed):
+        ee = []
+        rollout(env, executor, seed, on_step=lambda e: ee.append(e.ee_T()[:3, 3].copy()))
+        return np.array(ee)
+
+    in_one_go = CoarseExecutor(bundle, seed=3)
+    path(in_one_go, 40)
+    second = path(in_one_go, 41)
+    alone, other_noise = path(CoarseExecutor(bundle, seed=3), 41), path(CoarseExecutor(bundle, seed=4), 41)
+    env.close()
+    assert np.array_equal(second, alone)
+    assert not np.allclose(second[-1], other_noise[-1])  # the noise does move the arm
+
+
 def test_fine_offsets_stay_inside_the_sphere_around_the_coarse_target(grape_env, pick_and_place_demo):
     """Whatever the fine policy outputs, the target the arm is sent is within 5 cm of the coarse target,
     and the fine step runs ten times per coarse step."""
@@ -197,6 +220,21 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     assert ex._at_keyframe(np.eye(4)) and np.allclose(ex.target, key) and not ex.closed
     ee["T"] = key
     assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
+
+
+def test_the_plan_is_done_settle_steps_after_its_last_event(pick_and_place_demo):
+    """With no gripper event left to make, the executor's plan is over once what it let go has had
+    SETTLE control steps to come to rest (evaluation ends the trial there)."""
+    bundle, ex = _at_first_phase(pick_and_place_demo)
+    ex.tick = ex.last_event = 0
+    for _ in range(bundle.n_events):
+        ex.tick += 5 * SETTLE
+        assert not ex.done  # an event is still to come
+        ex._event(not ex.closed)
+    ex.tick += SETTLE - 1
+    assert not ex.done
+    ex.tick += 1
+    assert ex.done
 
 
 def test_a_refused_event_drops_the_rest_of_the_plan(pick_and_place_demo):

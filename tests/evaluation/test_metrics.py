@@ -25,3 +25,26 @@ def test_counts_length_and_success_as_the_paper_defines_them():
 def test_no_episodes_is_an_error():
     with pytest.raises(ValueError):
         summarize([], SUBTASKS)
+
+
+def test_a_trial_ends_where_its_policy_is_done():
+    import numpy as np
+
+    from egoshot.evaluation import rollout
+    from egoshot.sim import make
+
+    class Still:  # holds the arm still, and is done after 7 steps
+        name = "still"
+
+        def reset(self, env):
+            self.steps, self.done = 0, False
+
+        def act(self, obs):
+            self.steps += 1
+            self.done = self.steps >= 7
+            return np.zeros(7)
+
+    env = make("scale-grape", robot="panda")
+    result = rollout(env, Still(), seed=3)
+    env.close()
+    assert result.steps == 7 and result.ended == "policy done" and not result.success

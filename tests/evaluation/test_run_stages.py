@@ -16,12 +16,13 @@ def test_plan_runs_each_stage_after_what_it_needs(tmp_path, ablations):
     for stage, needs in plan.items():
         for need in needs:  # so one job, running the plan in its order, has what each stage needs
             assert order.index(need) < order.index(stage), (stage, need)
-    assert {f"eval {name}" for name in _systems(tmp_path, config)} <= set(plan)
+    # Each system's trials in two parts, one per job, so that both cores evaluate the last one.
+    assert {f"eval {name} ({k}/2)" for name in _systems(tmp_path, config) for k in (1, 2)} <= set(plan)
     assert ("state-only" in plan) == ablations
     groups = {group for group, _, _ in _systems(tmp_path, config).values()}
     assert groups == ({"system", "baseline", "fine", "ablation"} if ablations else {"system", "baseline"})
     # The full system's chain, the longest, is taken first; the baselines fill the other core.
-    assert order.index("eval egoshot") < order.index("bc")
+    assert order.index("eval egoshot (2/2)") < order.index("bc")
 
 
 def test_the_ablations_come_with_the_full_preset_unless_asked():

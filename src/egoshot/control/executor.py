@@ -52,6 +52,12 @@ STALL_STEPS, STALL_GAIN = 3, 0.01
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose (and as many more to its pre-grasp)
 PRE_GRASP = 0.05  # m: back along the approach from a close's pose, where the arm lines up first
 DWELL = 1  # coarse steps still after each gripper event, for the gripper to act
+# After the plan's last gripper event the executor has no event left to make, and its trial is over once
+# what it let go has had SETTLE control steps (2 s) to come to rest.  On development trials (20 each,
+# seeds 52000-52019: pour-seasoning's four systems, pull-drawer's and open-box's full system and classical
+# control) every last subtask done after that event was done within 6 steps of it, none later; classical
+# control, its container let go beside the plate, stood there for the 500 steps left to the step limit.
+SETTLE = 40
 # rad: the first phase's object shows the robot the side it showed the hand, turned by up to
 # ProliferationConfig.facing (25 deg): its fits turned further than this are wrong ones of a near-square
 # footprint (pull-drawer's cabinet: 7 of 50 scenes fitted 90 deg off, the handle 29 cm from the real one;
@@ -129,9 +135,12 @@ class CoarseExecutor:
         self.env = env
         self.ticks_per_step = max(1, int(round(self.bundle.coarse_dt / env.control_dt)))
         self._locate(env)
+        # Each trial its own noise, the same whichever trials ran before it (an evaluation in parts gives
+        # what one in one go does): from the env's episode seed, else from a count of episodes.
         self.episodes = getattr(self, "episodes", -1) + 1
-        self.generator = torch.Generator().manual_seed(self.seed + self.episodes)  # each episode its own noise
-        self.tick, self._planned = 0, -1
+        trial = env.episode_seed if getattr(env, "episode_seed", None) is not None else self.episodes
+        self.generator = torch.Generator().manual_seed(self.seed + trial)
+        self.tick, self._planned, self.last_event = 0, -1, 0
         self._first_phase()
         self.target = self.commanded = env.ee_T()
         self.coarse_direction = np.zeros(3)  # this coarse step's move (world), for the fine reward
@@ -299,10 +308,16 @@ class CoarseExecutor:
         while it does, the policy sees and moves the taught gripper, and the robot's follows it by that
         offset, so what it holds moves as the demo's did."""
         self.grasp = self.grasps.get(self.phase, np.eye(4)) if closed else np.eye(4)
-        self.closed, self.phase = closed, self.phase + 1
+        self.closed, self.phase, self.last_event = closed, self.phase + 1, self.tick
         self.queue.clear()
         self.gaps = []
         self.still = DWELL
+
+    @property
+    def done(self) -> bool:
+        """The plan is over: its last gripper event made, SETTLE control steps ago (evaluation ends the
+        trial there)."""
+        return self.phase >= self.bundle.n_events and self.tick - self.last_event >= SETTLE
 
     # -- the fine schedule -------------------------------------------------------------------------
     def p_target(self) -> np.ndarray:

@@ -20,6 +20,7 @@ class EpisodeResult:
     sum_reward: float
     max_reward: float
     subtask_steps: list[int]  # control step at which each completed subtask first held
+    ended: str = ""  # why the trial ended: "success", "step limit" or "policy done" (``rollout``)
 
 
 def summarize(results: list[EpisodeResult], subtasks: tuple[str, ...], eval_s: float | None = None,

@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,6 +102,7 @@ def run(config: RunConfig, out: str | Path, force: bool = False, progress: bool 
         write_demo(demo, rec, demo_path, force=True)
         _record(out, {"extract": round(time.perf_counter() - t, 1)})
     _run_stages(out, config, progress)
+    _join_parts(out, config)
     recorded = {s: t for s, t in _recorded(out).items() if s in plan or s in ("synth", "extract")}
 
     systems = _systems(out, config)
@@ -137,7 +139,10 @@ def _record(out: Path, times: dict[str, float]) -> None:
 
 
 def _read_result(out: Path, name: str) -> dict:
-    path = out / "results" / f"{_slug(name)}.json"
+    return _read_json(out / "results" / f"{_slug(name)}.json", name)
+
+
+def _read_json(path: Path, name: str) -> dict:
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError) as e:
@@ -152,11 +157,38 @@ def _plan(out: Path, config: RunConfig) -> dict[str, tuple[str, ...]]:
     finetuned = tuple(f"finetune {g}" for g in PRETRAINED_GROUPS)
     plan = {"policy": (), **{f"pretrained {g}": () for g in PRETRAINED_GROUPS},
             **{f"finetune {g}": (f"pretrained {g}",) for g in PRETRAINED_GROUPS}, "ensemble": ("policy", *finetuned),
-            "fine": ("ensemble",), "eval egoshot": ("fine",), "bc": ()}
+            "fine": ("ensemble",), **{stage: ("fine",) for stage in _eval_stages("egoshot", config)}, "bc": ()}
     if config.ablations:
         plan["state-only"] = ()
-    plan.update({f"eval {name}": needs for name, (_, needs, _) in _systems(out, config).items()})
+    plan.update({stage: needs for name, (_, needs, _) in _systems(out, config).items()
+                 for stage in _eval_stages(name, config)})
     return plan
+
+
+def _parts(config: RunConfig) -> int:
+    """How many parts each system's trials are evaluated in: one per job, so that the last systems to
+    be evaluated (the full system, after SAC) keep every core busy to the end."""
+    return max(1, min(config.jobs, config.trials))
+
+
+def _eval_stages(name: str, config: RunConfig) -> list[str]:
+    parts = _parts(config)
+    return [f"eval {name}"] if parts == 1 else [f"eval {name} ({k}/{parts})" for k in range(1, parts + 1)]
+
+
+def _eval_part(stage: str) -> tuple[str, int, int]:
+    """An evaluation stage's system, part and number of parts (``_eval_stages``)."""
+    match = re.fullmatch(r"eval (.+) \((\d+)/(\d+)\)", stage)
+    return (match[1], int(match[2]), int(match[3])) if match else (stage[5:], 1, 1)
+
+
+def _part_trials(config: RunConfig, part: int, parts: int) -> range:
+    bounds = np.linspace(0, config.trials, parts + 1).round().astype(int)
+    return range(bounds[part - 1], bounds[part])
+
+
+def _part_path(out: Path, name: str, part: int, parts: int) -> Path:
+    return out / "results" / "parts" / f"{_slug(name)}.{part}-of-{parts}.json"
 
 
 def _done(out: Path, config: RunConfig, stage: str) -> bool:
@@ -169,7 +201,8 @@ def _done(out: Path, config: RunConfig, stage: str) -> bool:
     if stage.startswith("finetune "):
         return (_finetuned(out, stage.split(" ", 1)[1]) / "policy" / "config.json").is_file()
     if stage.startswith("eval "):
-        return (out / "results" / f"{_slug(stage[5:])}.json").is_file()
+        name, part, parts = _eval_part(stage)
+        return (out / "results" / f"{_slug(name)}.json").is_file() or _part_path(out, name, part, parts).is_file()
     return (out / {"policy": "bundle/bundle.json", "ensemble": "bundle/ensemble/ensemble.json",
                    "fine": "bundle/fine/fine.json", "bc": "baselines/bc/bundle.json",
                    "state-only": "baselines/state-only/bundle.json"}[stage]).is_file()
@@ -314,7 +347,7 @@ def _do(out: str, config: RunConfig, stage: str, progress: bool) -> None:
             env.close()
         fine.save(out / "bundle" / "fine", overwrite=True)
     elif stage.startswith("eval "):
-        _evaluate_system(str(out), config, stage[5:], progress)
+        _evaluate_system(str(out), config, *_eval_part(stage), progress=progress)
     else:
         raise ValueError(f"no stage {stage!r}")
 
@@ -389,21 +422,46 @@ def _systems(out: Path, config: RunConfig) -> dict:
     return systems
 
 
-def _evaluate_system(out: str, config: RunConfig, name: str, progress: bool) -> None:
-    """Evaluate one system over the protocol's trials into ``results/<name>.json``."""
+def _evaluate_system(out: str, config: RunConfig, name: str, part: int = 1, parts: int = 1,
+                     progress: bool = False) -> None:
+    """Evaluate one system over the protocol's trials (or part ``part`` of ``parts`` of them) into
+    ``results/<name>.json`` (``results/parts/``, joined by ``_join_parts`` once all are there)."""
     from egoshot.evaluation import evaluate
     from egoshot.sim import make
 
     group, _, factory = _systems(Path(out), config)[name]
+    trials = _part_trials(config, part, parts)
     with _one_thread():  # one trial's small batches: one thread is faster
         env = make(config.task, robot="panda")
-        summary = evaluate(env, factory(), config.trials, EVAL_SEED + 1000 * config.seed, progress=progress,
-                           variants=list(env.task.variants))
+        summary = evaluate(env, factory(), len(trials), EVAL_SEED + 1000 * config.seed, progress=progress,
+                           variants=list(env.task.variants), first=trials.start)
         env.close()
-    path = Path(out) / "results" / f"{_slug(name)}.json"
-    path.parent.mkdir(exist_ok=True)
+    path = Path(out) / "results" / f"{_slug(name)}.json" if parts == 1 else _part_path(Path(out), name, part, parts)
+    path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps({**summary, "policy": name, "group": group}))
+
+
+def _join_parts(out: Path, config: RunConfig) -> None:
+    """Each system evaluated in parts: its ``results/<name>.json`` over all its trials, as one
+    evaluation in one go would have written it (the trials' noise does not depend on which ran before)."""
+    from egoshot.evaluation.metrics import EpisodeResult, summarize
+    from egoshot.sim.tasks import task_class
+
+    parts = _parts(config)
+    for name in _systems(out, config):
+        path = out / "results" / f"{_slug(name)}.json"
+        if parts == 1 or path.is_file():
+            continue
+        docs = [_read_json(_part_path(out, name, k, parts), name) for k in range(1, parts + 1)]
+        episodes = [EpisodeResult(**e) for doc in docs for e in doc["per_episode"]]
+        summary = summarize(episodes, task_class(config.task).subtasks,
+                            eval_s=sum(doc["aggregated"]["eval_s"] for doc in docs),
+                            **{k: docs[0][k] for k in ("task", "robot", "policy", "seed")})
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps({**summary, "group": docs[0]["group"]}))
+        for k in range(1, parts + 1):
+            _part_path(out, name, k, parts).unlink()
 
 
 def _rollout_video(env, executor, config: RunConfig, path: Path) -> Path:

@@ -138,6 +138,7 @@ class TaskEnv(gym.Env):
         self.observation_space = gym.spaces.Dict(spaces)
         self.progress = 0
         self.steps = 0
+        self.episode_seed: int | None = None
         self.physics_hook = None  # called after every physics step when set: hook(env)
 
     # -- world ---------------------------------------------------------------------------------
@@ -175,6 +176,7 @@ class TaskEnv(gym.Env):
     # -- gymnasium -----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self.episode_seed = seed  # None: the episode goes on from the generator of the last seeded one
         options = options or {}
         variant = options.get("variant", self.fixed_variant)
         if variant is None:
