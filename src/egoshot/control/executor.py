@@ -104,6 +104,7 @@ class CoarseExecutor:
         self.policy = policy or bundle.policy  # or an Ensemble, predicting as one policy
         self.name = name or f"egoshot-{bundle.policy.config.encoder}"
         self.seed = seed
+        self.tick, self._planned, self.last_event = 0, -1, 0  # control steps this episode (``reset``)
 
     # -- perception ----------------------------------------------------------------------------
     def _locate(self, env) -> None:
