@@ -99,6 +99,8 @@ def test_sac_trains_and_round_trips(world, tmp_path):
     controller = train_fine(env, ex, FineConfig(steps=300, learning_starts=100, batch_size=32))
     controller.save(tmp_path / "fine")
     again = FineController.load(tmp_path / "fine")
+    # What its training saw is kept: here all coarse steps (an untrained policy nears no keypose).
+    assert again.trained == controller.trained == {"control_steps": 300, "fine_steps": 0, "updates": 0}
     obs = np.random.default_rng(0).normal(size=(5, OBS_DIM)).astype(np.float32)
     for o in obs:
         a, b = controller.offset(o), again.offset(o)

@@ -12,6 +12,7 @@ resumes where it stopped; the training inside a stage resumes from its checkpoin
 5. ``results/``    every system evaluated with the paper's protocol -- 40 trials, the task's object
                    variants in turn (pull-drawer 4 x 10, open-box and pour-seasoning 2 x 20) -- on
                    seeds from ``EVAL_SEED + 1000 * seed``, never used in development or training;
+                   each system's trials in parts, one per job (``results/parts/`` until all are done);
 6. ``report.md``   the tables (systems and baselines as the paper's Table 1; with ``ablations``, the
                    fine controllers as its Table 2 and the ablations as its Table 3), ``plots/`` and
                    ``rollout.mp4``.

@@ -98,12 +98,12 @@ class FineEnv(gym.Env):
             self.executor.begin_step()
             if self.executor.fine_applies():
                 return None
-            if self.executor.phase >= self.executor.bundle.n_events:
+            if self.executor.phase >= self.executor.bundle.n_events or self.spent:
                 return False, True, info
             self.task_obs, _, terminated, truncated, info = self.env.step(self.executor.act(self.task_obs))
             self.control_steps += 1
-            if terminated or truncated or self.spent:
-                return terminated, truncated or not terminated, info
+            if terminated or truncated:
+                return terminated, truncated, info
 
     def step(self, action):
         if self.spent:  # the budget ran out in ``reset``: nothing left to do
@@ -125,8 +125,9 @@ class FineController:
     """A trained fine policy: ``offset(observation)`` -> an offset (3,) inside the sphere of ``radius``
     (the 5 cm action space; a wider one only for the ablation without it), in the reference frame."""
 
-    def __init__(self, model, config: FineConfig, radius: float = SPHERE):
+    def __init__(self, model, config: FineConfig, radius: float = SPHERE, trained: dict | None = None):
         self.model, self.config, self.radius = model, config, radius
+        self.trained = trained or {}  # what its training saw: control steps, its own steps, gradient updates
 
     def offset(self, observation: np.ndarray) -> np.ndarray:
         action, _ = self.model.predict(observation, deterministic=True)
@@ -135,7 +136,7 @@ class FineController:
     def save(self, path: str | Path, overwrite: bool = False) -> None:
         with atomic_folder(path, force=overwrite) as tmp:
             self.model.save(tmp / MODEL_FILE)
-            (tmp / CONFIG_FILE).write_text(json.dumps(asdict(self.config), indent=2))
+            (tmp / CONFIG_FILE).write_text(json.dumps({**asdict(self.config), "trained": self.trained}, indent=2))
 
     @classmethod
     def load(cls, path: str | Path) -> FineController:
@@ -145,6 +146,7 @@ class FineController:
         try:
             doc = json.loads((path / CONFIG_FILE).read_text())
             units = doc.setdefault("observation_units", "metres")  # saved before the field
+            trained = doc.pop("trained", {})
             config = FineConfig(**{**doc, "net_arch": tuple(doc["net_arch"]), "reward": RewardConfig(**doc["reward"])})
             model = SAC.load(path / MODEL_FILE, device="cpu")
         except Exception as e:  # missing, truncated or foreign files: many kinds of error
@@ -152,7 +154,7 @@ class FineController:
         if units != FineConfig.observation_units:
             raise UserError(f"{path} was trained on observations in {units}, this egoshot gives them in "
                             f"{FineConfig.observation_units}: delete it, and `egoshot run` trains it again")
-        return cls(model, config)
+        return cls(model, config, trained=trained)
 
 
 class ProportionalFine:
@@ -182,7 +184,8 @@ def train_fine(task_env, executor, config: FineConfig = FineConfig(), progress: 
     model.set_logger(Logger(folder=None, output_formats=[]))  # its default leaves an SB3-<time> folder in /tmp
     # Its own steps are fewer than the control steps: the budget ends the learning (total_timesteps only bounds it).
     model.learn(total_timesteps=config.steps, callback=_budget(env, config.steps, progress))
-    return FineController(model, config)
+    return FineController(model, config, trained={"control_steps": env.control_steps, "fine_steps": env.fine_steps,
+                                                   "updates": model._n_updates})
 
 
 def _budget(env: FineEnv, steps: int, progress: bool):
