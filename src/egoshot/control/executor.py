@@ -104,7 +104,6 @@ class CoarseExecutor:
         self.policy = policy or bundle.policy  # or an Ensemble, predicting as one policy
         self.name = name or f"egoshot-{bundle.policy.config.encoder}"
         self.seed = seed
-        self.tick, self._planned, self.last_event = 0, -1, 0  # control steps this episode (``reset``)
 
     # -- perception ----------------------------------------------------------------------------
     def _locate(self, env) -> None:
@@ -139,9 +138,8 @@ class CoarseExecutor:
         # Each trial its own noise, the same whichever trials ran before it (an evaluation in parts gives
         # what one in one go does): from the env's episode seed, else from a count of episodes.
         self.episodes = getattr(self, "episodes", -1) + 1
-        trial = env.episode_seed if getattr(env, "episode_seed", None) is not None else self.episodes
+        trial = self.episodes if env.episode_seed is None else env.episode_seed
         self.generator = torch.Generator().manual_seed(self.seed + trial)
-        self.tick, self._planned, self.last_event = 0, -1, 0
         self._first_phase()
         self.target = self.commanded = env.ee_T()
         self.coarse_direction = np.zeros(3)  # this coarse step's move (world), for the fine reward
@@ -149,6 +147,7 @@ class CoarseExecutor:
 
     def _first_phase(self) -> None:
         """The plan at an episode's start: the first phase, the gripper open, nothing planned yet."""
+        self.tick, self._planned, self.last_event = 0, -1, 0  # control steps this episode
         self.phase, self.closed = 0, False
         self.queue: deque = deque()
         self.history: deque = deque(maxlen=self.policy.config.n_obs_steps)
