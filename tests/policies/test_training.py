@@ -40,9 +40,10 @@ def test_windows_and_grouped_batches(episodes):
     n = len(episodes[0].state)
     last = data.batch(torch.tensor([n - 1]))["action"][0]
     assert torch.all(last[1:, :6] == 0) and torch.all(last[1:, 6] == last[0, 6])
-    batch = data.sample(32, torch.Generator().manual_seed(0))
+    per_cloud = TrainConfig().steps_per_cloud
+    batch = data.sample(32, torch.Generator().manual_seed(0), per_cloud)
     assert batch["state"].shape == (32, 2, 11) and batch["action"].shape == (32, 16, 7)
-    assert len(batch["points"]) == len(torch.unique(batch["cloud_index"])) <= 32 // WindowDataset.GROUP + 8
+    assert len(batch["points"]) == len(torch.unique(batch["cloud_index"])) <= 32 // per_cloud + 8
 
 
 def test_resume_equals_uninterrupted(episodes, tmp_path):

@@ -33,6 +33,10 @@ class TrainConfig:
     ema_power: float = 0.75  # EMA warm-up as diffusion_policy's: decay 1 - (1 + step)^-power, capped
     ema_max_decay: float = 0.9999
     checkpoint_every: int = 500
+    # Steps drawn per cloud in a batch (each distinct cloud is encoded once per batch): 8 clouds of 8 steps
+    # instead of 16 of 4 cut a step of the egocentric policy's training 162 -> 106 ms (the cloud encoder's
+    # backward was most of it; 4 clouds of 16: 103 ms).
+    steps_per_cloud: int = 8
     seed: int = 0
 
 
@@ -47,8 +51,6 @@ class WindowDataset:
     A step's cloud is one of few per episode (one per reference object), so batches are drawn as
     groups of steps that see the same cloud, and each distinct cloud is encoded once per batch.
     """
-
-    GROUP = 4  # steps per cloud in a batch
 
     def __init__(self, episodes: list, n_obs_steps: int, horizon: int):
         if not episodes:
@@ -84,11 +86,11 @@ class WindowDataset:
         """Every step's cloud (for fitting the normaliser: the distinct clouds are enough)."""
         return self.clouds
 
-    def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
-        """A batch: anchors drawn uniformly over steps, each with GROUP - 1 companions seeing its cloud
-        (so every step is still equally likely)."""
-        anchors = torch.randint(0, len(self), (max(1, batch_size // self.GROUP),), generator=generator)
-        c = self.cloud_ix[anchors].repeat_interleave(self.GROUP)
+    def sample(self, batch_size: int, generator: torch.Generator, per_cloud: int) -> dict[str, torch.Tensor]:
+        """A batch: anchors drawn uniformly over steps, each with ``per_cloud`` - 1 companions seeing its
+        cloud (so every step is still equally likely)."""
+        anchors = torch.randint(0, len(self), (max(1, batch_size // per_cloud),), generator=generator)
+        c = self.cloud_ix[anchors].repeat_interleave(per_cloud)
         pick = (torch.rand(len(c), generator=generator) * self._count[c]).long()
         return self.batch(self._by_cloud[self._start[c] + pick])
 
@@ -142,7 +144,7 @@ def train(policy: DiffusionPolicy, data: WindowDataset, config: TrainConfig, out
     t0 = time.perf_counter() - log["seconds"]
     bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=not progress, leave=False)
     while step < config.steps:
-        loss = policy.compute_loss(data.sample(config.batch_size, batches), generator=noise)
+        loss = policy.compute_loss(data.sample(config.batch_size, batches, config.steps_per_cloud), generator=noise)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
