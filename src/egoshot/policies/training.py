@@ -34,8 +34,9 @@ class TrainConfig:
     ema_max_decay: float = 0.9999
     checkpoint_every: int = 500
     # Steps drawn per cloud in a batch (each distinct cloud is encoded once per batch): 8 clouds of 8 steps
-    # instead of 16 of 4 cut a step of the egocentric policy's training 162 -> 106 ms (the cloud encoder's
-    # backward was most of it; 4 clouds of 16: 103 ms).
+    # instead of 16 of 4 cut a step of pour-seasoning's egocentric policy 136 -> 113 ms, two trainings side
+    # by side as ``egoshot run`` runs them (the cloud encoder's backward was most of it; alone, 4 clouds
+    # of 16 gained 3 % more).
     steps_per_cloud: int = 8
     seed: int = 0
 
