@@ -8,11 +8,13 @@ from egoshot.evaluation.extraction import _match_object, true_events
 
 
 def test_true_events_are_the_5mm_rule_on_the_true_gaps(tmp_path):
-    """Close where both fingertips come within 5 mm, open where they leave; a 2-frame brush is no grasp."""
+    """Close where both fingertips come within 5 mm, open where they leave past 7.5 mm (not where a resting
+    finger shifts to 6 mm); a 2-frame brush is no grasp."""
     n = 100
     a, b = np.full(n, 0.1), np.full(n, 0.1)
     a[20:40] = -0.001  # pinched (the gap is signed: contact pushes in a little)
-    a[40:] = np.linspace(0.006, 0.05, n - 40)  # the fingers open and leave
+    a[30:34] = 0.006  # a finger resting on it shifts
+    a[40:] = np.linspace(0.008, 0.05, n - 40)  # the fingers open and leave
     b[70:72] = 0.003  # brushes past the other object
     np.savez(tmp_path / "contact_gaps.npz", cup=a, plate=b)
     assert true_events(tmp_path) == [{"frame": 20, "event": "close", "object": "cup"},

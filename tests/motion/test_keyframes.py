@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from egoshot.motion.keyframes import (SegmentConfig, change_points, closed_status, gripper_events,
-                                      interaction_segments)
+                                      interaction_segments, interaction_signals)
 
 
 def _pinch_distances(rng):
@@ -86,6 +86,24 @@ def test_a_change_point_just_before_the_goal_is_the_goals_own():
         assert interaction_segments(events, np.array([20, cp]), first_frame=0)[0]["start"] == 20
     assert interaction_segments(events, np.array([20, 50 - margin]), first_frame=0)[0]["start"] == 50 - margin
     assert interaction_segments(events, np.array([20, 49]), 0, goal_margin=0)[0]["start"] == 49
+
+
+def test_a_segment_never_reaches_back_past_the_event_before_it():
+    """The gripper closing is itself a change of the interaction: the release's segment starts no
+    earlier, even where PELT found no change in between."""
+    events = [{"frame": 20, "event": "close"}, {"frame": 90, "event": "open"}]
+    assert [s["start"] for s in interaction_segments(events, np.array([5, 15]), first_frame=0)] == [5, 20]
+    assert [s["start"] for s in interaction_segments(events, np.array([5, 40]), first_frame=0)] == [5, 40]
+
+
+def test_the_distance_signal_is_zero_while_the_gripper_holds():
+    """A fixed object's model stays where the drawer was as the hand pulls it: its measured distance
+    grows while held, but the gripper holds what it touches."""
+    T = np.tile(np.eye(4), (30, 1, 1))
+    distance = np.linspace(0.1, 0.0, 30) + np.where(np.arange(30) >= 20, 0.05, 0.0)
+    closed = np.arange(30) >= 20
+    s = interaction_signals(T, np.arange(30), 30.0, distance, closed)
+    assert np.all(s[20:, 2] == 0) and np.allclose(s[:20, 2], distance[:20])
 
 
 def _held(m=60, close_at=10):

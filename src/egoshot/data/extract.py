@@ -90,8 +90,9 @@ BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9),
 @dataclass
 class ExtractConfig:
     hands: str = "mediapipe"  # or "simulated" (synthetic recordings only)
-    # Frames of the centred Savitzky-Golay filters: over 0.3 s (at 30 fps) for the signals that time events
-    # and segments, over 0.8 s for the demo's trajectory.  The lift's error is about 1 cm a frame, and 9
+    # Frames of the centred Savitzky-Golay filters: over 0.3 s (at 30 fps) for the fingers' opening that times
+    # events, over 0.8 s for the demo's trajectory (and the segments' signals, whose changes came and went
+    # with a 9-frame filter's noise).  The lift's error is about 1 cm a frame, and 9
     # frames leave half of it; 25 took the benchmark's median position error 1.37 -> 1.28 cm and rotation
     # error 12.8 -> 10.3 deg (21-35 frames alike; 45 bend the hand's own motion).  Its rotations over
     # 1.6 s: a pinch's jaw axis runs between fingertips 2 cm apart, so a lift's error turns it by 26 deg
@@ -618,14 +619,12 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
     if trackers[main].portable:
         T_obj_grip_raw = _rigid_holds(T_obj_grip_raw, frames, events, trackers[main].name)
     breaks = [e["frame"] for e in events]
-    T_sig = smooth_poses(T_obj_grip_raw, frames, config.smoothing_window, breaks)
-    w_sig = smooth_series(width[:, None], frames, config.smoothing_window, breaks)[:, 0]
     T_obj_grip = smooth_poses(T_obj_grip_raw, frames, config.trajectory_window, breaks, config.rotation_window)
     width = smooth_series(width[:, None], frames, config.trajectory_window, breaks)[:, 0]
     closed = closed_status(frames, events)
     actions = directional_actions(T_obj_grip, frames, rec.fps, closed)
-    tip_distance = _tip_distance(T_sig, w_sig, trackers, order, T_cam_objs, frames)
-    signals = interaction_signals(T_sig, frames, rec.fps, tip_distance, config.segments)
+    tip_distance = _tip_distance(T_obj_grip, width, trackers, order, T_cam_objs, frames)
+    signals = interaction_signals(T_obj_grip, frames, rec.fps, tip_distance, closed, config.segments)
     cps = frames[change_points(signals, config.segments)]
     segments = interaction_segments(events, cps, int(frames[0]), config.segments.goal_margin)
 
@@ -650,7 +649,7 @@ def _assemble(rec, config, detections, kp_cam, trackers, T_cam_objs, dist_all, p
 
 
 def _tip_distance(T_obj_grip, width, trackers, order, T_cam_objs, frames) -> np.ndarray:
-    """The smoothed fingertips' distance to the nearest object's model (m, capped): PELT's d(t).
+    """The trajectory's fingertips' distance to the nearest object's model (m, capped): PELT's d(t).
     (Events use the fingertips' observed surface instead, which is exact at contact but noisier.)"""
     y = T_obj_grip[:, :3, 1]
     tips = T_obj_grip[:, None, :3, 3] + np.stack([-0.5, 0.5])[None, :, None] * width[:, None, None] * y[:, None]

@@ -149,7 +149,7 @@ def _record(env: TaskEnv, kind: str, seed: int) -> Demo | None:
     T_obj_gripper = T_main_world @ T_world_ee
     actions = directional_actions(T_obj_gripper, frames, fps, closed)
     distance = dist.min(axis=0)  # to the nearest object, as extraction measures it
-    cps = frames[change_points(interaction_signals(T_obj_gripper, frames, fps, distance))]
+    cps = frames[change_points(interaction_signals(T_obj_gripper, frames, fps, distance, closed))]
     others = {n: T_main_world @ T_world[n] for n in order[1:]}
     demo_clouds = {"object": voxel_down(geo.transform_points(T_main_world[0], clouds[main]))}
     demo_clouds.update({n: voxel_down(geo.transform_points(T_main_world[0], clouds[n])) for n in order[1:]})

@@ -8,7 +8,7 @@ Everything after the reference frame -- tracking, hand lifting, smoothing -- sho
 The true gripper events are the core paper's rule applied to the true geometry: the gripper closes
 where both the thumb's and the index finger's surfaces come within 5 mm of an object
 (``truth/contact_gaps.npz``, exact distances from the simulation) and opens where that gap grows
-past 5 mm again for a few frames.  The simulated hand's grasp welds are not the truth: a hand can
+past 7.5 mm for a few frames.  The simulated hand's grasp welds are not the truth: a hand can
 pull a drawer by its tab, fingers on it, without the weld ever engaging.
 
 Segment boundaries have no physical truth; the true ones are PELT's on the true signals (true hand
@@ -28,8 +28,8 @@ from egoshot.data.extract import FAR
 from egoshot.data.proliferate import demo_phases, jaw_rotation_distance
 from egoshot.errors import UserError
 from egoshot.motion.gripper import gripper_from_hand
-from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, gripper_events, interaction_segments,
-                                      interaction_signals)
+from egoshot.motion.keyframes import (EventConfig, SegmentConfig, change_points, closed_status, gripper_events,
+                                      interaction_segments, interaction_signals)
 
 FOLLOWS = 0.03  # m: a tracked object follows a true one if their origins stay this close (median)
 
@@ -63,10 +63,13 @@ def contact_gaps(truth: Path) -> tuple[list[str], np.ndarray]:
 
 
 def true_events(truth: Path, close_below: float = EventConfig.close_below) -> list[dict]:
-    """[{"frame", "event", "object"}]: the close/open events of the true hand-object gaps (no noise,
-    so no hysteresis band: the gap crossing ``close_below`` either way, for 3 frames to open)."""
+    """[{"frame", "event", "object"}]: the close/open events of the true hand-object gaps: closed where
+    the gap falls under ``close_below``, open where it passes 1.5 times that for 3 frames.  The gaps are
+    exact, but fingers resting on a handle shift by a millimetre: open-drawer-1's read 4-6 mm for 20
+    frames of one grasp (the simulated hand's weld held throughout), which a band at 5 mm made a
+    release and a grasp again."""
     names, gaps = contact_gaps(truth)
-    config = EventConfig(close_below=close_below, open_above=close_below, open_frames=3)
+    config = EventConfig(close_below=close_below, open_above=1.5 * close_below, open_frames=3)
     events = gripper_events(gaps, np.arange(gaps.shape[1]), config)
     return [{**e, "object": names[e["object"]]} for e in events]
 
@@ -115,7 +118,7 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
     # Segments: PELT on the true signals, with the demo's settings, against the demo's segments.
     seg_config = SegmentConfig(**demo.meta.get("config", {}).get("segments", {}))
     true_dist = np.minimum(contact_gaps(truth)[1][:, f].min(axis=0), FAR)
-    signals = interaction_signals(G_true, f, demo.fps, true_dist, seg_config)
+    signals = interaction_signals(G_true, f, demo.fps, true_dist, closed_status(f, truth_events), seg_config)
     true_segments = interaction_segments(truth_events, f[change_points(signals, seg_config)], int(f[0]),
                                          seg_config.goal_margin)
     seg_err = [abs(a["start"] - b["start"]) for a, b in zip(demo.segments, true_segments)] if kinds else []

@@ -12,12 +12,16 @@ missed just before that sample, in the middle of them).
 
 Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), w(t), d(t)] and
 takes t_s = the last change point before each goal frame t_g (here: every gripper event).  v and w
-are slopes over a few frames (``interaction_signals``): an extracted hand's frame-to-frame jitter,
-and the zero velocity a finite difference gives before every frame missed, were changes to PELT.
-The goal makes its own change -- the hand stops at contact, the gap opens at release -- which PELT
-places a few frames either side of the event; one just before it would start a segment of a few
-frames and flip the real start by the whole interaction as noise moves it by a frame.  So a change
-point counts as a segment's start only ``goal_margin`` frames or more before its goal.
+are slopes over a few frames of the demo's smoothed trajectory (``interaction_signals``): an
+extracted hand's frame-to-frame jitter, and the zero velocity a finite difference gives before every
+frame missed, were changes to PELT.  d is zero while the gripper is closed: it holds what it touches
+(measured, a fixed object's model stays where the drawer was as the hand pulls it, and a carried
+one's gap follows the hand's noise).  The goal makes its own change -- the hand stops at contact,
+the gap opens at release -- which PELT places up to about 0.4 s before the event; one just before
+it would start a segment of a few frames and flip the real start by the whole interaction as noise
+moves it by a frame.  So a change point counts as a segment's start only ``goal_margin`` frames or
+more before its goal.  And a segment never reaches back past the event before it: the gripper
+closing or opening is itself a change of the interaction.
 """
 
 from __future__ import annotations
@@ -57,10 +61,12 @@ class SegmentConfig:
     # angular one is large: a gripper turned from two fingertips 2-8 cm apart turns by about 1 rad/s
     # of noise even over the slope's window, where the hand holds still.
     scales: tuple[float, float, float] = (0.05, 2.0, 0.02)
-    penalty: float = 10.0  # PELT penalty per signal, in those units squared (larger = fewer changes)
+    penalty: float = 30.0  # PELT penalty per signal, in those units squared (larger = fewer changes): at 10,
+    # changes within a slow stretch (a carry, a hand easing in) came and went with the extraction's noise
     min_size: int = 8  # samples between change points
     model: str = "l2"
-    goal_margin: int = 8  # frames: a change point nearer before a goal than this is the goal's own
+    goal_margin: int = 12  # frames: a change point nearer before a goal than this is the goal's own (at 8,
+    # the hand's stop at contact, found 7-10 frames before the grasp, started the segment or did not)
     velocity_window: int = 4  # frames either side of a sample over which v and w are its slopes
 
 
@@ -179,11 +185,13 @@ def closed_status(frames: np.ndarray, events: list[dict]) -> np.ndarray:
 
 
 def interaction_signals(T_obj_gripper: np.ndarray, frames: np.ndarray, fps: float, distance: np.ndarray,
-                        config: SegmentConfig = SegmentConfig()) -> np.ndarray:
+                        closed: np.ndarray, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
     """S(t) = [v, w, d] (M, 3): the gripper's speed and angular speed in the object frame, slopes over
-    ``config.velocity_window`` frames either side, and its ``distance`` to the nearest object."""
+    ``config.velocity_window`` frames either side, and its ``distance`` to the nearest object, zero
+    where the gripper is ``closed`` (M,)."""
     vel = window_velocities(T_obj_gripper, frames, fps, config.velocity_window)
-    return np.column_stack([np.linalg.norm(vel[:, :3], axis=1), np.linalg.norm(vel[:, 3:], axis=1), distance])
+    return np.column_stack([np.linalg.norm(vel[:, :3], axis=1), np.linalg.norm(vel[:, 3:], axis=1),
+                            np.where(closed, 0.0, distance)])
 
 
 def change_points(signals: np.ndarray, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
@@ -201,11 +209,12 @@ def change_points(signals: np.ndarray, config: SegmentConfig = SegmentConfig()) 
 
 def interaction_segments(events: list[dict], cps_frames: np.ndarray, first_frame: int,
                          goal_margin: int = SegmentConfig.goal_margin) -> list[dict]:
-    """[{"start", "goal", "event"}]: t_s = max{tau <= t_g - goal_margin}, or the first frame if no
-    change point precedes."""
+    """[{"start", "goal", "event"}]: t_s = max{tau <= t_g - goal_margin}, and no earlier than the event
+    before (or the first frame)."""
     segments = []
-    for e in events:
-        before = cps_frames[cps_frames <= e["frame"] - goal_margin]
-        segments.append({"start": int(before.max()) if len(before) else int(first_frame), "goal": e["frame"],
+    for k, e in enumerate(events):
+        earliest = events[k - 1]["frame"] if k else first_frame
+        before = cps_frames[(cps_frames <= e["frame"] - goal_margin) & (cps_frames >= earliest)]
+        segments.append({"start": int(before.max()) if len(before) else int(earliest), "goal": e["frame"],
                          "event": e["event"]})
     return segments
