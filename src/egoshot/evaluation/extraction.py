@@ -12,7 +12,8 @@ past 7.5 mm for a few frames.  The simulated hand's grasp welds are not the trut
 pull a drawer by its tab, fingers on it, without the weld ever engaging.
 
 Segment boundaries have no physical truth; the true ones are PELT's on the true signals (true hand
-motion in the true object frame, the true hand-object gap), with the same settings.
+motion in the true object frame, the true hand-object gap, zero between the true events), with the
+same settings.
 """
 
 from __future__ import annotations
