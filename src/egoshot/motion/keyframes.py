@@ -14,14 +14,14 @@ Segments: the interaction-centric paper (sec. III-C) runs PELT on S(t) = [v(t), 
 takes t_s = the last change point before each goal frame t_g (here: every gripper event).  v and w
 are slopes over a few frames of the demo's smoothed trajectory (``interaction_signals``): an
 extracted hand's frame-to-frame jitter, and the zero velocity a finite difference gives before every
-frame missed, were changes to PELT.  d is zero while the gripper is closed: it holds what it touches,
-though a fixed object's model stays where the drawer was as the hand pulls it (its measured gap
-grew through the hold) and a carried one's gap follows the hand's noise.  The goal makes its own
-change -- the hand stops at contact, the gap opens at release -- which PELT places up to about 0.4 s before the event; one just before
-it would start a segment of a few frames and flip the real start by the whole interaction as noise
-moves it by a frame.  So a change point counts as a segment's start only ``goal_margin`` frames or
-more before its goal.  And a segment never reaches back past the event before it: the gripper
-closing or opening is itself a change of the interaction.
+frame missed, were changes to PELT.  d is zero while the gripper is closed: it holds what it
+touches, though a fixed object's model stays where the drawer was as the hand pulls it (its measured
+gap grew through the hold) and a carried one's gap follows the hand's noise.  The goal makes its own
+change -- the hand stops at contact, the gap opens at release -- which PELT places up to about 0.4 s
+before the event; one just before it would start a segment of a few frames and flip the real start
+by the whole interaction as noise moves it by a frame.  So a change point counts as a segment's
+start only ``goal_margin`` frames or more before its goal.  And a segment never reaches back past
+the event before it: the gripper closing or opening is itself a change of the interaction.
 """
 
 from __future__ import annotations
