@@ -232,6 +232,30 @@ def test_the_robot_grasp_straddles_the_objects_middle_along_the_jaws():
     assert abs(grasp[0, 3]) < 0.003 and abs(grasp[1, 3]) < 0.002
 
 
+def test_the_robot_grasp_reaches_down_to_what_it_pinches_not_to_the_tallest_part():
+    """An L-shaped bracket: a 6.4 x 3.2 cm plate 1.2 cm thick, a 4.4 cm flange across its +x end.  Pinched
+    from above across its width over the plate (the gripper tilted 20 deg, as the demo's hand was), or
+    along its length between the plate's end and the flange, the fingertips go under half the plate's
+    height (no lower than the table gap), not 7 mm under the flange's middle, 3 mm over the plate; a
+    wheel's pinch stays where it was, 7 mm under its middle."""
+    from egoshot.data.proliferate import TABLE_GAP, TIP_BELOW, robot_grasp
+
+    rng = np.random.default_rng(0)
+    plate = rng.uniform([-0.032, -0.016, 0.0], [0.02, 0.016, 0.012], (1500, 3))
+    flange = rng.uniform([0.02, -0.016, 0.0], [0.032, 0.016, 0.044], (600, 3))
+    bracket = np.concatenate([plate, flange])
+    tilted = geo.axis_angle_to_matrix([np.radians(20), 0.0, 0.0]) @ np.diag([1.0, -1.0, -1.0])  # closing along y
+    for R, at in ((tilted, [-0.004, 0.002, 0.03]), (geo.axis_angle_to_matrix([0.0, 0.0, np.pi / 2]) @ tilted,
+                                                    [0.0, 0.0, 0.03])):
+        grasp = robot_grasp(geo.make_T(R, at), bracket)
+        assert grasp[2, 3] <= max(0.006 - TIP_BELOW, TABLE_GAP) + 1e-9
+    r, a = 0.02 * np.sqrt(rng.uniform(0, 1, 600)), rng.uniform(-np.pi, np.pi, 600)  # its top face and rim
+    wheel = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(600, 0.024)])
+    wheel[::3] = np.column_stack([0.02 * np.cos(a[::3]), 0.02 * np.sin(a[::3]), rng.uniform(0, 0.024, 200)])
+    grasp = robot_grasp(geo.make_T(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 0.03]), wheel)
+    assert np.isclose(grasp[2, 3], 0.5 * wheel[:, 2].max() - TIP_BELOW)
+
+
 def test_the_robot_grasp_holds_a_handle_by_the_handle():
     """A shaker (a 2.2 cm round wall, 12 cm tall) with a flat 8 mm tab standing out 3 cm on its -x side,
     pinched from above on the tab, seen 9 mm to its side and tilted 15 deg: the jaws close level across
