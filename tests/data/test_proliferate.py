@@ -234,26 +234,30 @@ def test_the_robot_grasp_straddles_the_objects_middle_along_the_jaws():
 
 def test_the_robot_grasp_reaches_down_to_what_it_pinches_not_to_the_tallest_part():
     """An L-shaped bracket: a 6.4 x 3.2 cm plate 1.2 cm thick, a 4.4 cm flange across its +x end.  Pinched
-    from above across its width over the plate (the gripper tilted 20 deg, as the demo's hand was), or
-    along its length between the plate's end and the flange, the fingertips go under half the plate's
-    height (no lower than the table gap), not 7 mm under the flange's middle, 3 mm over the plate; a
-    wheel's pinch stays where it was, 7 mm under its middle."""
-    from egoshot.data.proliferate import TABLE_GAP, TIP_BELOW, robot_grasp
+    from above 7 mm under half its height, the tips would close over the plate on air (across its width)
+    or on the flange with one pad alone (along its length): they go down until the pads meet it centred,
+    TIP_BELOW under the plate's top, also with the gripper tilted 20 deg as the demo's hand was.  A
+    wheel's pinch, and a knob's on a wider base, stay where they were: the pads meet them centred."""
+    from egoshot.data.proliferate import TIP_BELOW, robot_grasp
 
     rng = np.random.default_rng(0)
     plate = rng.uniform([-0.032, -0.016, 0.0], [0.02, 0.016, 0.012], (1500, 3))
     flange = rng.uniform([0.02, -0.016, 0.0], [0.032, 0.016, 0.044], (600, 3))
     bracket = np.concatenate([plate, flange])
-    tilted = geo.axis_angle_to_matrix([np.radians(20), 0.0, 0.0]) @ np.diag([1.0, -1.0, -1.0])  # closing along y
-    for R, at in ((tilted, [-0.004, 0.002, 0.03]), (geo.axis_angle_to_matrix([0.0, 0.0, np.pi / 2]) @ tilted,
-                                                    [0.0, 0.0, 0.03])):
-        grasp = robot_grasp(geo.make_T(R, at), bracket)
-        assert grasp[2, 3] <= max(0.006 - TIP_BELOW, TABLE_GAP) + 1e-9
+    down = np.diag([1.0, -1.0, -1.0])  # closing along y
+    tilted = geo.axis_angle_to_matrix([np.radians(20), 0.0, 0.0]) @ down
+    lengthwise = geo.axis_angle_to_matrix([0.0, 0.0, np.pi / 2])
+    for R in (down, tilted, lengthwise @ down, lengthwise @ tilted):
+        grasp = robot_grasp(geo.make_T(R, [-0.004, 0.002, 0.03]), bracket)
+        assert 0.012 - TIP_BELOW - 0.002 <= grasp[2, 3] <= 0.012 - TIP_BELOW + 1e-9
     r, a = 0.02 * np.sqrt(rng.uniform(0, 1, 600)), rng.uniform(-np.pi, np.pi, 600)  # its top face and rim
     wheel = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(600, 0.024)])
     wheel[::3] = np.column_stack([0.02 * np.cos(a[::3]), 0.02 * np.sin(a[::3]), rng.uniform(0, 0.024, 200)])
-    grasp = robot_grasp(geo.make_T(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 0.03]), wheel)
+    grasp = robot_grasp(geo.make_T(down, [0.0, 0.0, 0.03]), wheel)
     assert np.isclose(grasp[2, 3], 0.5 * wheel[:, 2].max() - TIP_BELOW)
+    dial = np.concatenate([wheel * [1.5, 1.5, 0.6], wheel * [0.6, 0.6, 1.0] + [0.0, 0.0, 0.014]])  # 6 cm base, knob
+    grasp = robot_grasp(geo.make_T(down, [0.0, 0.0, 0.05]), dial)
+    assert np.isclose(grasp[2, 3], 0.5 * dial[:, 2].max() - TIP_BELOW)
 
 
 def test_the_robot_grasp_holds_a_handle_by_the_handle():

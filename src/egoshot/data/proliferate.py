@@ -41,7 +41,6 @@ FIXED_REACH = 0.03  # m: how far along the pads' width a close on a fixed object
 HANDLE_WIDTH = 0.3  # a part under this fraction of a portable object's width across the jaws is a handle
 HANDLE_DEPTH = 0.03  # m: fingertips closing on a handle from above go at least this far under its top
 SQUARE_TURN, SQUARE_REACH, SQUARE_BAND = 35, 0.015, 0.008  # deg, m, m: squaring the jaws to a handle (_square_to)
-FACE_BAND = 0.008  # m: the points this near either end of the span the jaws close across are the faces they meet
 JAW_CLEARANCE = 0.005  # m: each side, between the open jaws and what they close across (_across_narrow)
 PAD_EDGE = 0.005  # m: a part whose points come this near both edges of the pads' width fills them (sampled clouds)
 # s either side of a gripper event: the frames whose mean rotation is the event's keypose's.  A pinch's
@@ -330,26 +329,32 @@ def robot_grasp(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     dy = 0.5 * (between[:, 1].min() + between[:, 1].max()) if len(between) else 0.0
     key[:2, 3] += (dx * key[:3, 0] + dy * key[:3, 1])[:2]  # across the object, at the height set above
     if from_above:
-        key[2, 3] = min(key[2, 3], max(0.5 * _pinched_height(key, cloud) - TIP_BELOW, TABLE_GAP))
+        key[2, 3] = _pinch_height(key, cloud)
     return key
 
 
-def _pinched_height(key: np.ndarray, cloud: np.ndarray) -> float:
-    """The height (z, over the table) both pads of ``key``, closing from above, can reach down to on
-    ``cloud``: the lower of the object's heights at the two faces they meet, in the column of table
-    under the pads (level: a tilted gripper's own x leans into what stands above); the object's top
-    where nothing lies under them.  A part's tallest point need not be where it is pinched:
-    pull-drawer's bracket, pinched across its 1.2 cm plate beside a 4.4 cm flange, had the fingertips
-    3 mm over the plate (7 mm under the flange's middle), and closed on air in 6 of 10 trials."""
+def _pinch_height(key: np.ndarray, cloud: np.ndarray) -> float:
+    """The fingertips' height (z over the table) for ``key``, closing from above on ``cloud``: its own,
+    unless what the pads would touch there -- the object's points in the column under the pads (level:
+    a tilted gripper's own x leans into what stands above), TIP_BELOW to PAD_LENGTH over the tips -- is
+    off the middle of the span the jaws close across: the jaws close together, so one pad would meet it
+    alone, or none would.  Then the highest height, down to TABLE_GAP, at which it is centred (within
+    JAW_CLEARANCE).  pull-drawer's bracket, pinched 7 mm under half its height: across its 1.2 cm plate
+    the tips were 3 mm over it and closed on air; along it, on its 4.4 cm flange at one end alone (6 of
+    10 trials missed).  A knob on a wider base is pinched by the knob, centred."""
     y = key[:3, 1]
     x = np.cross(y, [0.0, 0.0, 1.0])
     offset = cloud - key[:3, 3]
     pads = np.abs(offset @ x) < FINGER_HALF_WIDTH
     if not np.any(pads):
-        return float(cloud[:, 2].max())
+        return float(key[2, 3])
     across, heights = offset[pads] @ y, cloud[pads, 2]
-    faces = (across < across.min() + FACE_BAND, across > across.max() - FACE_BAND)
-    return float(min(heights[face].max() for face in faces))
+    middle = 0.5 * (across.min() + across.max())
+    for tip in np.arange(key[2, 3], TABLE_GAP - 1e-9, -0.001):
+        touched = across[(heights >= tip + TIP_BELOW) & (heights <= tip + PAD_LENGTH)]
+        if len(touched) and abs(0.5 * (touched.min() + touched.max()) - middle) < JAW_CLEARANCE:
+            return float(tip)
+    return float(key[2, 3])
 
 
 def _across_narrow(key: np.ndarray, cloud: np.ndarray) -> np.ndarray:
