@@ -340,8 +340,8 @@ def _pinch_height(key: np.ndarray, cloud: np.ndarray) -> float:
     off the middle of the span the jaws close across: the jaws close together, so one pad would meet it
     alone, or none would.  Then the highest height, down to TABLE_GAP, at which it is centred (within
     JAW_CLEARANCE).  pull-drawer's bracket, pinched 7 mm under half its height: across its 1.2 cm plate
-    the tips were 3 mm over it and closed on air; along it, on its 4.4 cm flange at one end alone (6 of
-    10 trials missed).  A knob on a wider base is pinched by the knob, centred."""
+    the tips were 3 mm over it and closed on air; along it, on its 4.4 cm flange at one end alone (5 of
+    10 development trials closed on it and missed).  A knob on a wider base is pinched by the knob, centred."""
     y = key[:3, 1]
     x = np.cross(y, [0.0, 0.0, 1.0])
     offset = cloud - key[:3, 3]
