@@ -152,6 +152,23 @@ def test_released_object_may_be_corrected_by_more_than_max_step(tracked_box):
     assert np.linalg.norm(tracker.T[:3, 3] - T_true[:3, 3]) < 0.003
 
 
+def test_locate_finds_a_part_seen_in_part_centimetres_from_the_guess():
+    """A 4 cm part (a cylinder 5 cm tall) seen only from one side, 100-odd noisy points, 1.5 cm and
+    15 deg from the guess (as a part found between fingers is): ``locate`` aligns it within 4 mm, with
+    most of the model matched, and leaves the tracker's pose alone."""
+    rng = np.random.default_rng(0)
+    a, z = rng.uniform(-np.pi, np.pi, 1500), rng.uniform(0.0, 0.05, 1500)
+    model = np.column_stack([0.02 * np.cos(a), 0.02 * np.sin(a), z])
+    tracker = ObjectTracker("part", model, np.eye(4), voxel=0.004)
+    D = geo.make_T(Rotation.from_rotvec([0.0, 0.0, np.radians(15)]).as_matrix(), [0.012, -0.006, 0.006])
+    seen = model[(model[:, 0] > 0.005) & (rng.uniform(size=1500) < 0.15)]
+    seen = geo.transform_points(D, seen) + rng.normal(0.0, 0.001, seen.shape)
+    T, fitness = tracker.locate(seen, np.eye(4))
+    centre = np.array([0.0, 0.0, 0.025])  # a turn about its axis is unseen on a cylinder: compare points
+    assert np.linalg.norm(geo.transform_points(T, centre[None]) - geo.transform_points(D, centre[None])) < 0.004
+    assert fitness > 0.4 and np.array_equal(tracker.T, np.eye(4))
+
+
 def test_real_tum_frame_table_and_objects():
     """Real TUM fr3 desk: the desk-top plane is parallel to the floor, 0.5-0.85 m above it, with objects on it."""
     if not (REAL / "TUM_depth.png").exists():

@@ -66,6 +66,11 @@ TAKEN_SHARE, TAKEN_WITHIN = 0.6, 60  # an object this much seen through within 2
 # (later too, where the hand has not been seen AWAY from it since: a hand hidden near an object, glimpsed
 # 6-8 cm off it, may still take it; open-box-1-calm's hand, hidden 400 frames, does)
 AWAY = 0.10  # m
+# A portable object seen gone where the hand was not seen taking it is looked for between the fingers
+# (``_found_at_hand``): ICP from its centre at the pinch, turned by each of these, accepted at this fitness
+# and within this of the pinch.
+FOUND_TURNS, FOUND_FITNESS, FOUND_NEAR = np.radians([0, 90, 180, 270]), 0.5, 0.04
+FOUND_CLEARANCE = 0.012  # m: the scene this near the hand's bones (joint centres) is its fingers
 STAY_GAP = 10  # frames: the pinch unseen for up to this long between two frames at an object stayed there
 STEADY_FRAMES, GRASP_OUTLIER = 5, np.radians(30)  # a grasp's rotation is judged against the hand's last
 # 5 frames at the object (the gripper's rotations 8-16 deg apart in a synthetic pour)
@@ -390,6 +395,7 @@ class _Tracking:
         # object: if it is then taken away unseen, the hand took it; its fingers closed on arrival
         self.away = [0] * len(trackers)  # samples in a row the hand is seen AWAY from each since that stay,
         # kept at 2 once it is: then it did not take it, however long it was hidden after
+        self.in_place = [0] * len(trackers)  # the last frame each was seen where it stood
         self.part: list[np.ndarray | None] = [None] * len(trackers)  # a fixed object's gripped part (a
         # drawer's handle, a lid's edge), gripper frame: it may move with the hand
         self.at_object = [deque(maxlen=STEADY_FRAMES) for _ in trackers]  # (frame, T_obj_hold) of the
@@ -437,6 +443,32 @@ class _Tracking:
         if len(recent) >= GRASP_FRAMES:
             T_obj_hold[:3, 3] = np.median([T[:3, 3] for T in recent[-GRASP_FRAMES:]], axis=0)
         return np.linalg.inv(T_obj_hold)
+
+    def _found_at_hand(self, k: int, scene: np.ndarray, kp: np.ndarray) -> np.ndarray | None:
+        """Portable object k's pose (camera frame) between the fingers of the lifted hand ``kp``, where it
+        is seen gone from where it stood and the hand was not seen taking it: taken in a reach the camera
+        did not see (open-box-2's part, its hand hidden for 70 frames while it took it).  ICP of its model
+        from its centre at the pinch, turned about its up axis by each of FOUND_TURNS, on the ``scene``
+        about the pinch less what lies within FOUND_CLEARANCE of the hand's bones (the scene less the
+        hand, with the clearance that keeps a hand out of the static scene, kept 4-90 of the 200-470
+        points seen of that part); the best fit over FOUND_FITNESS that moved less than FOUND_NEAR from
+        its guess, else None."""
+        tr, T_was = self.trackers[k], self.trackers[k].T
+        pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0)
+        near = scene[np.linalg.norm(scene - pinch, axis=1) < tr.radius + FOUND_NEAR]
+        bones = np.array(BONES)
+        near = near[_segment_distance(near, kp[bones[:, 0]], kp[bones[:, 1]]).min(axis=1) > FOUND_CLEARANCE]
+        best, best_fit = None, FOUND_FITNESS
+        if len(near) < 0.2 * len(tr.points):
+            return None
+        for turn in FOUND_TURNS:  # about its own up axis: it stood upright
+            T0 = T_was.copy()
+            T0[:3, :3] = T_was[:3, :3] @ geo.axis_angle_to_matrix([0.0, 0.0, turn])
+            T0[:3, 3] += pinch - geo.transform_points(T0, tr.points.mean(axis=0)[None])[0]
+            T, fitness = tr.locate(near, T0)
+            if fitness >= best_fit and np.linalg.norm(T[:3, 3] - T0[:3, 3]) < FOUND_NEAR:
+                best, best_fit = T, fitness
+        return best
 
     def _correct(self, k: int, points: np.ndarray, T: np.ndarray, T_cam_ref: np.ndarray, max_step) -> bool:
         """Object k's pose by ICP from the prediction T against the scene ``points`` about it (the hand
@@ -493,12 +525,22 @@ class _Tracking:
         for k, tr in enumerate(self.trackers):
             model = tr.points_cam()
             gone, in_view = seen_through(model, depth, K)
-            if self._may_have_taken(k, i):
-                if in_view.sum() >= 30 and gone.sum() > TAKEN_SHARE * in_view.sum():  # taken away, unseen
-                    arrived, left, T_hold_obj = self.reached[k]
-                    self._take(k, T_hold_obj)
-                    dist[k, arrived:left + 1] = 0.0  # the fingers were on it while the pinch stayed, hidden
-                    self.reached[k] = None
+            taken = self.held[k] is None and in_view.sum() >= 30 and gone.sum() > TAKEN_SHARE * in_view.sum()
+            if taken and self._may_have_taken(k, i):  # taken away, unseen
+                arrived, left, T_hold_obj = self.reached[k]
+                self._take(k, T_hold_obj)
+                dist[k, arrived:left + 1] = 0.0  # the fingers were on it while the pinch stayed, hidden
+                self.reached[k] = None
+            elif taken and tr.portable and T_hold is not None:  # the hand came back with it?
+                T_found = self._found_at_hand(k, scene, kp)
+                if T_found is not None:
+                    self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_found
+                    self._take(k, np.linalg.inv(T_hold) @ T_found)
+                    tr.hold(T_found)
+                    model = tr.points_cam()
+                    dist[k, self.in_place[k] + 1:i] = 0.0  # it left with the fingers on it, since last seen there
+            elif self.held[k] is None and in_view.sum() >= 30:
+                self.in_place[k] = i
             if self.held[k] is None:  # a held model moves with the hand's noisy pose: nothing to see through
                 model = model[~gone]
             if self.part[k] is not None and T_grip is not None:  # the gripped part has moved with the hand

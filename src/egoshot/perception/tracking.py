@@ -123,6 +123,21 @@ class ObjectTracker:
         return ok
 
 
+    def locate(self, near: np.ndarray, T_guess: np.ndarray) -> tuple[np.ndarray, float]:
+        """The pose and fitness of the model aligned to ``near`` from a rough ``T_guess`` (centimetres
+        off), by point-to-point ICP, coarse then fine; the pose is not taken.  ``update``'s point to
+        plane, on the hundred-odd points seen of a part between fingers, slid 7 m off."""
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        target, T, fitness = to_cloud(near), T_guess, 0.0
+        for dist in ICP_DISTANCES:
+            result = reg.registration_icp(self._icp_source, target, dist, T, reg.TransformationEstimationPointToPoint(),
+                                          reg.ICPConvergenceCriteria(max_iteration=30))
+            T, fitness = np.array(result.transformation), float(result.fitness)
+        return T, fitness
+
+
 def degenerate(cloud) -> bool:
     """Whether ICP on ``cloud`` (with normals) can slide the camera unseen: a plain table alone lets it
     slide anywhere along the table, a table and one cabinet face along their edge.  The smallest
