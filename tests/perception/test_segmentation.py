@@ -155,7 +155,7 @@ def test_released_object_may_be_corrected_by_more_than_max_step(tracked_box):
 def test_locate_finds_a_part_seen_in_part_centimetres_from_the_guess():
     """A 4 cm part (a cylinder 5 cm tall) seen only from one side, 100-odd noisy points, 1.5 cm and
     15 deg from the guess (as a part found between fingers is): ``locate`` aligns it within 4 mm, with
-    most of the model matched, and leaves the tracker's pose alone."""
+    the side seen matched (over 0.4 of the model), and leaves the tracker's pose alone."""
     rng = np.random.default_rng(0)
     a, z = rng.uniform(-np.pi, np.pi, 1500), rng.uniform(0.0, 0.05, 1500)
     model = np.column_stack([0.02 * np.cos(a), 0.02 * np.sin(a), z])

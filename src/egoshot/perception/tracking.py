@@ -122,7 +122,6 @@ class ObjectTracker:
         self.T = T_new
         return ok
 
-
     def locate(self, near: np.ndarray, T_guess: np.ndarray) -> tuple[np.ndarray, float]:
         """The pose and fitness of the model aligned to ``near`` from a rough ``T_guess`` (centimetres
         off), by point-to-point ICP, coarse then fine; the pose is not taken.  ``update``'s point to
@@ -130,12 +129,12 @@ class ObjectTracker:
         import open3d as o3d
 
         reg = o3d.pipelines.registration
-        target, T, fitness = to_cloud(near), T_guess, 0.0
+        target, T = to_cloud(near), T_guess
         for dist in ICP_DISTANCES:
             result = reg.registration_icp(self._icp_source, target, dist, T, reg.TransformationEstimationPointToPoint(),
                                           reg.ICPConvergenceCriteria(max_iteration=30))
-            T, fitness = np.array(result.transformation), float(result.fitness)
-        return T, fitness
+            T = np.array(result.transformation)
+        return T, float(result.fitness)
 
 
 def degenerate(cloud) -> bool:
