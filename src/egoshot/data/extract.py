@@ -444,6 +444,10 @@ class _Tracking:
             T_obj_hold[:3, 3] = np.median([T[:3, 3] for T in recent[-GRASP_FRAMES:]], axis=0)
         return np.linalg.inv(T_obj_hold)
 
+    def _holding(self) -> bool:
+        """Whether the fingers hold something: a portable object, or a fixed one's part."""
+        return any(h is not None for h in self.held) or any(p is not None for p in self.part)
+
     def _found_at_hand(self, k: int, scene: np.ndarray, kp: np.ndarray) -> np.ndarray | None:
         """Portable object k's pose (camera frame) between the fingers of the lifted hand ``kp``, where it
         is seen gone from where it stood and the hand was not seen taking it: taken in a reach the camera
@@ -531,7 +535,7 @@ class _Tracking:
                 self._take(k, T_hold_obj)
                 dist[k, arrived:left + 1] = 0.0  # the fingers were on it while the pinch stayed, hidden
                 self.reached[k] = None
-            elif taken and tr.portable and T_hold is not None:  # the hand came back with it?
+            elif taken and tr.portable and T_hold is not None and not self._holding():  # back with it?
                 T_found = self._found_at_hand(k, scene, kp)
                 if T_found is not None:
                     self.T_ref_obj[k] = np.linalg.inv(T_cam_ref) @ T_found
