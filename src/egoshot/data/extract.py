@@ -444,9 +444,10 @@ class _Tracking:
             T_obj_hold[:3, 3] = np.median([T[:3, 3] for T in recent[-GRASP_FRAMES:]], axis=0)
         return np.linalg.inv(T_obj_hold)
 
-    def _holding(self) -> bool:
-        """Whether the fingers hold something: a portable object, or a fixed one's part."""
-        return any(h is not None for h in self.held) or any(p is not None for p in self.part)
+    def _holding(self, besides: int | None = None) -> bool:
+        """Whether the fingers hold something (but object ``besides``): a portable object, or a fixed one's part."""
+        return any((self.held[j] is not None or self.part[j] is not None) for j in range(len(self.trackers))
+                   if j != besides)
 
     def _found_at_hand(self, k: int, scene: np.ndarray, kp: np.ndarray) -> np.ndarray | None:
         """Portable object k's pose (camera frame) between the fingers of the lifted hand ``kp``, where it
@@ -462,13 +463,13 @@ class _Tracking:
         near = scene[np.linalg.norm(scene - pinch, axis=1) < tr.radius + FOUND_NEAR]
         bones = np.array(BONES)
         near = near[_segment_distance(near, kp[bones[:, 0]], kp[bones[:, 1]]).min(axis=1) > FOUND_CLEARANCE]
-        best, best_fit = None, FOUND_FITNESS
         if len(near) < 0.2 * len(tr.points):
             return None
+        centre, best, best_fit = tr.points.mean(axis=0), None, FOUND_FITNESS
         for turn in FOUND_TURNS:  # about its own up axis: it stood upright
             T0 = T_was.copy()
             T0[:3, :3] = T_was[:3, :3] @ geo.axis_angle_to_matrix([0.0, 0.0, turn])
-            T0[:3, 3] += pinch - geo.transform_points(T0, tr.points.mean(axis=0)[None])[0]
+            T0[:3, 3] += pinch - geo.transform_points(T0, centre[None])[0]
             T, fitness = tr.locate(near, T0)
             if fitness >= best_fit and np.linalg.norm(T[:3, 3] - T0[:3, 3]) < FOUND_NEAR:
                 best, best_fit = T, fitness
@@ -572,8 +573,7 @@ class _Tracking:
             if np.isfinite(dist[k, i]) or widening > ev.release_gap:  # let go, as the events judge it
                 band = ev.carried_open if self.held[k] is not None else ev.open_above
                 self.apart[k] = self.apart[k] + 1 if dist[k, i] > band or widening > ev.release_gap else 0
-            grips = k == nearest and dist[k, i] < config.hold_distance and not any(
-                self.held[j] is not None or self.part[j] is not None for j in range(len(self.trackers)) if j != k)
+            grips = k == nearest and dist[k, i] < config.hold_distance and not self._holding(besides=k)
             if grips and tr.portable and self.held[k] is None:
                 if not any(0 < i - j <= STAY_GAP for j, _ in self.at_object[k]):  # it arrived unseen
                     self._remeasure(k, rest, T_cam_ref)

@@ -69,7 +69,11 @@ def true_events(truth: Path, close_below: float = EventConfig.close_below) -> li
     exact, but fingers resting on a handle shift by a millimetre: open-drawer-1's read 4-6 mm for 20
     frames of one grasp (the simulated hand's weld held throughout), which a band at 5 mm made a
     release and a grasp again."""
-    names, gaps = contact_gaps(truth)
+    return _gap_events(*contact_gaps(truth), close_below)
+
+
+def _gap_events(names: list[str], gaps: np.ndarray, close_below: float) -> list[dict]:
+    """``true_events`` on gaps already read (``contact_gaps``)."""
     config = EventConfig(close_below=close_below, open_above=1.5 * close_below, open_frames=3)
     events = gripper_events(gaps, np.arange(gaps.shape[1]), config)
     return [{**e, "object": names[e["object"]]} for e in events]
@@ -100,7 +104,8 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
 
     # Events, in order.
     close_below = demo.meta.get("config", {}).get("events", {}).get("close_below", EventConfig.close_below)
-    truth_events = true_events(truth, close_below)
+    names, gaps = contact_gaps(truth)
+    truth_events = _gap_events(names, gaps, close_below)
     approach = f < truth_events[0]["frame"] if truth_events else np.ones(len(f), bool)
     kinds = [e["event"] for e in demo.events] == [e["event"] for e in truth_events]
     ev_err = [abs(a["frame"] - b["frame"]) for a, b in zip(demo.events, truth_events)] if kinds else []
@@ -118,7 +123,7 @@ def score_extraction(demo_path: str | Path, truth_rec: str | Path) -> dict:
 
     # Segments: PELT on the true signals, with the demo's settings, against the demo's segments.
     seg_config = SegmentConfig(**demo.meta.get("config", {}).get("segments", {}))
-    true_dist = np.minimum(contact_gaps(truth)[1][:, f].min(axis=0), FAR)
+    true_dist = np.minimum(gaps[:, f].min(axis=0), FAR)
     signals = interaction_signals(G_true, f, demo.fps, true_dist, closed_status(f, truth_events), seg_config)
     true_segments = interaction_segments(truth_events, f[change_points(signals, seg_config)], int(f[0]),
                                          seg_config.goal_margin)
