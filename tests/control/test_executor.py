@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from egoshot import geometry as geo
-from egoshot.control.executor import (JOINT_MARGIN, KEY_NEAR, KEY_ON, PRE_GRASP, SETTLE, STALL_GAIN, STALL_STEPS,
-                                      CoarseExecutor, _floor, observe_objects)
+from egoshot.control.executor import (GRASP_NEAR, JOINT_MARGIN, KEY_ON, PRE_GRASP, RELEASE_NEAR, SETTLE, STALL_GAIN,
+                                      STALL_STEPS, CoarseExecutor, _floor, observe_objects)
 from egoshot.perception.registration import register_upright
 from egoshot.policies.bundle import Bundle
 from egoshot.policies.diffusion.configuration import DiffusionConfig
@@ -195,7 +195,7 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     bundle, ex = _at_first_phase(pick_and_place_demo)
     key = ex._keypose()
     assert np.allclose(key[:3, 3], bundle.keyposes[0][:3, 3], atol=0.021) and abs(key[2, 1]) < 1e-9  # level jaws
-    ee = {"T": key @ geo.make_T(p=[0.0, 0.0, -0.5 * KEY_NEAR])}  # within KEY_NEAR, not yet reached
+    ee = {"T": key @ geo.make_T(p=[0.0, 0.0, -0.5 * GRASP_NEAR])}  # within GRASP_NEAR, not yet reached
     ex.env = SimpleNamespace(ee_T=lambda: ee["T"], controller=None)
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]  # the policy asks to close
     assert ex._at_keyframe(np.eye(4)) and np.allclose(ex.target, key) and not ex.closed
@@ -205,7 +205,7 @@ def test_gripper_acts_on_the_keyframe_pose(pick_and_place_demo):
     assert ex._at_keyframe(np.eye(4)) and ex.closed and ex.phase == 1
     ex._first_phase()
     ex.queue = [np.array([0, 0, 0, 0, 0, 0, 1.0])]
-    ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * KEY_NEAR])  # too far: the request is not granted
+    ee["T"] = key @ geo.make_T(p=[0.0, 0.0, 2 * GRASP_NEAR])  # too far: the request is not granted
     assert not ex._at_keyframe(np.eye(4)) and not ex.closed
     # Asked from beside the object, low: the arm backs out along the approach where it is, lines up
     # over the pose, then comes down onto it.
@@ -243,7 +243,7 @@ def test_a_refused_event_drops_the_rest_of_the_plan(pick_and_place_demo):
     policy, refused the drawer's release 35 deg off its pull, went on to back away with the tab still
     in its fingers and pushed the drawer shut)."""
     _, ex = _at_first_phase(pick_and_place_demo)
-    ee = {"T": ex._keypose() @ geo.make_T(p=[0.0, 0.0, -2 * KEY_NEAR])}
+    ee = {"T": ex._keypose() @ geo.make_T(p=[0.0, 0.0, -2 * GRASP_NEAR])}
     ex.env = SimpleNamespace(ee_T=lambda: ee["T"], controller=None)
     ex.history, ex.still = deque(maxlen=2), 0
     ask = np.array([0.0, 0.0, -0.1, 0, 0, 0, 1.0])  # down, and close
@@ -258,7 +258,7 @@ def test_a_refused_event_drops_the_rest_of_the_plan(pick_and_place_demo):
 
 
 def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_demo):
-    """Within KEY_NEAR, a policy that keeps closing in is left to it; one that stops (STALL_STEPS coarse
+    """Within GRASP_NEAR, a policy that keeps closing in is left to it; one that stops (STALL_STEPS coarse
     steps gaining under STALL_GAIN) without asking for the event is taken onto the pose."""
     _, ex = _at_first_phase(pick_and_place_demo)
     key = ex._keypose()
@@ -266,7 +266,7 @@ def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_
     ex.env = SimpleNamespace(ee_T=lambda: ee["T"], controller=None)
     ex.queue = [np.zeros(7)]  # the policy keeps the gripper open: it does not ask
     for k in range(STALL_STEPS + 2):  # closing in, 2 STALL_GAIN a step
-        ee["T"] = key @ geo.make_T(p=[0.0, 0.0, -0.9 * KEY_NEAR + 2 * STALL_GAIN * k])
+        ee["T"] = key @ geo.make_T(p=[0.0, 0.0, -0.9 * GRASP_NEAR + 2 * STALL_GAIN * k])
         assert not ex._at_keyframe(np.eye(4))
     for _ in range(STALL_STEPS - 1):  # hovering: not yet STALL_STEPS steps of it
         assert not ex._at_keyframe(np.eye(4))
@@ -276,27 +276,45 @@ def test_a_policy_hovering_by_the_keyframe_pose_is_taken_onto_it(pick_and_place_
 
 
 def test_a_policy_turning_away_from_the_keyframe_pose_is_taken_onto_it(pick_and_place_demo):
-    """Once within KEY_NEAR, a policy that turns away (the gap STALL_GAIN over its least so far) has
+    """Once within GRASP_NEAR, a policy that turns away (the gap STALL_GAIN over its least so far) has
     passed the event's pose: it is taken onto it, though still closing in fast enough not to stall; one
-    that turns away without coming within KEY_NEAR is left to it."""
+    that turns away without coming within GRASP_NEAR is left to it."""
     _, ex = _at_first_phase(pick_and_place_demo)
     key = ex._keypose()
     ee = {"T": key}
     ex.env = SimpleNamespace(ee_T=lambda: ee["T"], controller=None)
     ex.queue = [np.zeros(7)]  # the policy does not ask
     at = lambda gap: key @ geo.make_T(p=[0.0, 0.0, -gap])
-    for gap in (2.0 * KEY_NEAR, 1.2 * KEY_NEAR, 1.5 * KEY_NEAR):  # nearest outside KEY_NEAR: left alone
+    for gap in (2.0 * GRASP_NEAR, 1.2 * GRASP_NEAR, 1.5 * GRASP_NEAR):  # nearest outside GRASP_NEAR: left alone
         ee["T"] = at(gap)
         assert not ex._at_keyframe(np.eye(4))
     ex.gaps = []
-    nearest = 0.9 * KEY_NEAR - 9 * STALL_GAIN
+    nearest = 0.9 * GRASP_NEAR - 9 * STALL_GAIN
     for k in range(4):  # closing in, 3 STALL_GAIN a step
-        ee["T"] = at(0.9 * KEY_NEAR - 3 * STALL_GAIN * k)
+        ee["T"] = at(0.9 * GRASP_NEAR - 3 * STALL_GAIN * k)
         assert not ex._at_keyframe(np.eye(4))
     ee["T"] = at(nearest + 0.5 * STALL_GAIN)  # a wobble
     assert not ex._at_keyframe(np.eye(4))
     ee["T"] = at(nearest + 1.5 * STALL_GAIN)  # turned away
     assert ex._at_keyframe(np.eye(4)) and ex.servo == 1 and not ex.closed
+
+
+def test_a_release_is_made_nearer_its_pose_than_a_close(pick_and_place_demo):
+    """Between RELEASE_NEAR and GRASP_NEAR from the event's pose, a policy that turns away is taken onto
+    a close's pose, not onto a release's: the servo's few steps carrying a part from there left it short
+    of the drawer."""
+    between = 0.5 * (RELEASE_NEAR + GRASP_NEAR)
+    for closed in (False, True):
+        _, ex = _at_first_phase(pick_and_place_demo)
+        if closed:
+            ex._event(True)
+        key = ex._keypose()
+        ex.queue = [np.array([0, 0, 0, 0, 0, 0, float(closed)])]  # the policy does not ask for the event
+        ex.env = SimpleNamespace(ee_T=lambda p=key @ geo.make_T(p=[0.0, 0.0, -between]): p, controller=None)
+        assert not ex._at_keyframe(np.eye(4))
+        turned_away = key @ geo.make_T(p=[0.0, 0.0, -between - 1.5 * STALL_GAIN])
+        ex.env = SimpleNamespace(ee_T=lambda p=turned_away: p, controller=None)
+        assert ex._at_keyframe(np.eye(4)) is not closed and ex.servo == int(not closed)
 
 
 def test_a_close_the_arm_cannot_hold_is_turned_about_its_closing_axis(grape_env, pick_and_place_demo):

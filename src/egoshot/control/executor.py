@@ -10,11 +10,11 @@ since the phase and with it the reference frame change then.  Each action become
 target (the current pose moved by v dt, w dt in the reference frame), which ``ArmGuard`` tracks at
 the robot's control rate, within the safety limits.
 
-The gripper acts at the demo's keyframes (the core paper's keyframe supervision): within KEY_NEAR
-of the event's pose in the reference frame, when the policy asks for the event or has stopped closing
-in on it, or once it turns away after coming within KEY_NEAR (or within KEY_REACHED anyway), the
-robot goes onto that pose (to within KEY_ON; to a close, down its approach line) and the gripper
-closes or opens there.  Asked farther away, the event is refused, and the rest of the plan, which
+The gripper acts at the demo's keyframes (the core paper's keyframe supervision): near the event's
+pose in the reference frame (GRASP_NEAR for a close, RELEASE_NEAR for an opening), when the policy asks
+for the event or has stopped closing in on it, or once it turns away after coming that near (or within
+KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON; to a close, down its approach
+line) and the gripper closes or opens there.  Asked farther away, the event is refused, and the rest of the plan, which
 presupposes it, is dropped.  With ``keyframes=False`` (the ablation) the policy's own gripper command
 decides.  A close goes where a parallel gripper can close and the arm can hold (``_keypose``), which
 may not be the demo's pose; the robot then holds the object by that offset, and until it opens the
@@ -40,13 +40,21 @@ from egoshot.refine.reward import SPHERE
 
 CAMERAS = ("front", "side")
 GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
-KEY_NEAR, KEY_REACHED = 0.12, 0.01  # m: from a keyframe's pose, where an event may, and will, happen
+# m: from a keyframe's pose, where an event may happen.  A close's is wider: the servo's way onto the
+# object is short and lined up (PRE_GRASP), while a release moves what the arm carries, which the servo's
+# few steps may leave short of where it goes.  On pull-drawer's development trials (seeds 52000-52019),
+# the full system, the bracket weighing 0.8 to the pick-place member, came down 12.0-12.8 cm beside its
+# grasp and went away again in 3 of 20 bracket trials: at 0.15 all three grabbed it (17 of 20 done against
+# 14; over the four parts 18 of 20 against 16, the single policy's 16 unchanged).  At 0.15 for releases
+# too, the single policy let 2 of 5 small wheels go 7-8 cm short of the drawer (14 of 20 against 16).
+GRASP_NEAR, RELEASE_NEAR = 0.15, 0.12
+KEY_REACHED = 0.01  # m: from a keyframe's pose, where an event will happen
 KEY_ON = 0.003  # m: on the pose: the gripper acts (a 1 cm miss pinches a grape at the pads' edge)
-# A policy that has stopped closing in on a keyframe's pose within KEY_NEAR -- by under STALL_GAIN over
+# A policy that has stopped closing in on a keyframe's pose that near -- by under STALL_GAIN over
 # STALL_STEPS coarse steps -- is hovering by it (pull-drawer's carry: 7-11 cm over the drawer for 14
 # steps, the open request never coming): the event is due, so the arm goes onto the pose.
 STALL_STEPS, STALL_GAIN = 3, 0.01
-# A policy that came within KEY_NEAR and then turns away (the gap STALL_GAIN over its least) has passed
+# A policy that came that near and then turns away (the gap STALL_GAIN over its least) has passed
 # its nearest: the event is due there too.  pour-seasoning's full system, 10.5 cm from the container's release, was
 # 13.4 cm away one coarse step later and went back over the plate, the container never let go.
 SERVO_STEPS = 3  # coarse steps at most to go onto a keyframe's pose (and as many more to its pre-grasp)
@@ -236,8 +244,9 @@ class CoarseExecutor:
         self.gaps.append(gap)
         stalled = len(self.gaps) > STALL_STEPS and self.gaps[-1 - STALL_STEPS] - gap < STALL_GAIN
         nearest = min(self.gaps)
-        turned_away = nearest < KEY_NEAR and gap > nearest + STALL_GAIN
-        if gap < KEY_REACHED or ((asks or stalled) and gap < KEY_NEAR) or turned_away:
+        near = RELEASE_NEAR if self.closed else GRASP_NEAR
+        turned_away = nearest < near and gap > nearest + STALL_GAIN
+        if gap < KEY_REACHED or ((asks or stalled) and gap < near) or turned_away:
             self.servo, self.pre_steps = 1, 0
             self.target = self._servo_target(key)
             return True
@@ -266,7 +275,7 @@ class CoarseExecutor:
     def _keypose(self) -> np.ndarray:
         """The event's pose in the reference frame; a close where a parallel gripper closes, on the
         observed cloud: on a portable object ``robot_grasp``'s, as proliferation trained it, on a fixed
-        one ``fixed_grasp``'s (within KEY_NEAR the servo goes there, so the policy need not learn it),
+        one ``fixed_grasp``'s (near it the servo goes there, so the policy need not learn it),
         either turned where the arm could not hold it (``_holdable``); an opening where the grasp made
         takes the taught gripper's pose."""
         if self.phase not in self.keyposes:
