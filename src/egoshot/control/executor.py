@@ -44,9 +44,10 @@ GRIPPER_VOTE = 3  # predicted steps that decide each gripper command
 # object is short and lined up (PRE_GRASP), while a release moves what the arm carries, which the servo's
 # few steps may leave short of where it goes.  On pull-drawer's development trials (seeds 52000-52019),
 # the full system, the bracket weighing 0.8 to the pick-place member, came down 12.0-12.8 cm beside its
-# grasp and went away again in 3 of 20 bracket trials: at 0.15 all three grabbed it (17 of 20 done against
-# 14; over the four parts 18 of 20 against 16, the single policy's 16 unchanged).  At 0.15 for releases
-# too, the single policy let 2 of 5 small wheels go 7-8 cm short of the drawer (14 of 20 against 16).
+# grasp and went away again in 3 of 20 bracket trials, all three grabbed at 0.15 (for every event: 17 of 20
+# done against 14).  At 0.15 for releases too, the single policy let 2 of 5 small wheels go 7-8 cm short
+# of the drawer (14 of 20 over the four parts against 16); for closes only, the full system did 18 of 20
+# against 16, the single policy 16 as before.
 GRASP_NEAR, RELEASE_NEAR = 0.15, 0.12
 KEY_REACHED = 0.01  # m: from a keyframe's pose, where an event will happen
 KEY_ON = 0.003  # m: on the pose: the gripper acts (a 1 cm miss pinches a grape at the pads' edge)
