@@ -16,9 +16,9 @@ for the event or has stopped closing in on it, or once it turns away after comin
 KEY_REACHED anyway), the robot goes onto that pose (to within KEY_ON; to a close, down its approach
 line) and the gripper closes or opens there.  Asked farther away, the event is refused, and the rest of
 the plan, which presupposes it, is dropped.  With ``keyframes=False`` (the ablation) the policy's own
-gripper command decides.  A close goes where a parallel gripper can close and the arm can hold (``_keypose``), which
-may not be the demo's pose; the robot then holds the object by that offset, and until it opens the
-policy sees and moves the taught gripper, the robot's following.
+gripper command decides.  A close goes where a parallel gripper can close and the arm can hold
+(``_keypose``), which may not be the demo's pose; the robot then holds the object by that offset, and
+until it opens the policy sees and moves the taught gripper, the robot's following.
 """
 
 from __future__ import annotations
