@@ -460,7 +460,7 @@ class _Tracking:
         its guess, else None."""
         tr, T_was = self.trackers[k], self.trackers[k].T
         pinch = kp[[THUMB_TIP, INDEX_TIP]].mean(axis=0)
-        near = scene[np.linalg.norm(scene - pinch, axis=1) < tr.radius + FOUND_NEAR]
+        near = tr.near(scene, geo.make_T(p=pinch), margin=FOUND_NEAR)
         bones = np.array(BONES)
         near = near[_segment_distance(near, kp[bones[:, 0]], kp[bones[:, 1]]).min(axis=1) > FOUND_CLEARANCE]
         if len(near) < 0.2 * len(tr.points):
