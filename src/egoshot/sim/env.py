@@ -33,7 +33,7 @@ from egoshot import geometry as geo
 from egoshot.errors import InvalidActionError
 from egoshot.sim.hand import add_grasp_welds
 from egoshot.sim.robot import RobotController, contact_body_ids
-from egoshot.sim.scene import PHYSICS_DT, WORKSPACE, base_spec
+from egoshot.sim.scene import WORKSPACE, base_spec
 
 CONTROL_DT = 0.05  # 20 Hz
 MAX_LINEAR_SPEED = 0.5  # m/s
@@ -115,7 +115,6 @@ class TaskEnv(gym.Env):
         self.camera_size = camera_size  # (height, width)
         self.render_mode = render_mode
         self.fixed_variant = variant
-        self.n_substeps = int(round(CONTROL_DT / PHYSICS_DT))
         self._worlds: dict[str, tuple] = {}  # variant -> (model, data, controller, object geoms)
         self._renderer: mujoco.Renderer | None = None
         self._renderer_key = None
@@ -159,6 +158,7 @@ class TaskEnv(gym.Env):
             self._worlds[variant] = (model, data, controller, object_geoms)
         self.model, self.data, self.controller, self._object_geoms = self._worlds[variant]
         self.variant = variant
+        self.n_substeps = int(round(CONTROL_DT / self.model.opt.timestep))  # PHYSICS_DT, or the task's own
 
     @staticmethod
     def _subtree_bodies(model: mujoco.MjModel, root: int) -> list[int]:
