@@ -158,7 +158,7 @@ class TaskEnv(gym.Env):
             self._worlds[variant] = (model, data, controller, object_geoms)
         self.model, self.data, self.controller, self._object_geoms = self._worlds[variant]
         self.variant = variant
-        self.n_substeps = int(round(CONTROL_DT / self.model.opt.timestep))  # PHYSICS_DT, or the task's own
+        self.n_substeps = int(round(CONTROL_DT / self.model.opt.timestep))  # PHYSICS_DT, unless a task sets its own
 
     @staticmethod
     def _subtree_bodies(model: mujoco.MjModel, root: int) -> list[int]:

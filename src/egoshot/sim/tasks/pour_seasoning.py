@@ -10,7 +10,7 @@ every reset; the grains start in layers inside the container.
 Grain model: each grain is a free rigid sphere (free joint: it translates, rolls and spins) with
 real sliding friction (condim 3) against the container, the other grains, the table and the plate
 (friction coefficients: grain 0.5, container 0.6, plate 0.9, table 0.8; a pair uses the larger).
-Grain contacts are stiff and critically damped (solref 2 physics steps, 1.0).  The plate geoms have condim 6
+Grain contacts are stiff and critically damped (solref 5 ms, 1.0).  The plate geoms have condim 6
 with a small rolling friction (0.3 mm), so grains that land on it stop rolling as real,
 not-quite-round grains do; inside the container and between grains the contacts are condim 3.
 No contact priorities, no slide joints, no welds.
@@ -26,13 +26,6 @@ the same seeds, 36 control steps/s (elliptic, impratio 10), 57 (elliptic, imprat
 (pyramidal, depending on the load of the shared 2-core machine).  The grains are added top layer
 first (the sparse Newton factorisation eliminates the last bodies first) and the container walls
 do not touch the table (48 fewer contacts) -- both only for speed.
-
-PHYSICS_DT, this task's physics step, is 3.125 ms (16 a control step) where the other scenes take
-2 ms (25): the grains in the container are 80 % of an evaluation's time, and ``egoshot run`` took
-28 min here against the 25 asked.  Measured with the full system of one 2 ms bundle on seeds
-52000-52039 (two trials side by side): 25 successes at 2 ms, 16.2 ms a control step; 25 at 2.5 ms,
-13.5 ms; 26 at 3.125 ms, 12.1 ms.  The grains' contacts keep their 2 steps per time constant (6.25 ms,
-MuJoCo's least); the fingers' coupling (5 ms) gets MuJoCo's least, 6.25 ms, too.
 
 Variants: ``shaker`` (tall narrow: outer radius 2.2 cm, 12 cm tall) and ``jar`` (short wide: outer
 radius 3.0 cm, 8 cm tall).
@@ -60,7 +53,7 @@ import mujoco
 import numpy as np
 
 from egoshot import geometry as geo
-from egoshot.sim.env import CONTROL_DT, Task, TaskEnv
+from egoshot.sim.env import Task, TaskEnv
 from egoshot.sim.expert import Waypoint, WaypointExpert, top_down
 
 CONTAINERS = {  # variant -> (outer radius, height, mass) in m, m, kg
@@ -78,8 +71,7 @@ N_GRAINS = 32
 GRAIN_R = 0.003
 GRAIN_MASS = 0.0002  # 1.8 g/cm^3, like salt crystals
 GRAIN_FRICTION = [0.5, 0.005, 0.0001]  # sliding, torsional, rolling (rolling unused: condim 3)
-PHYSICS_DT = CONTROL_DT / 16  # s (see the module docstring)
-GRAIN_SOLREF = [2 * PHYSICS_DT, 1.0]  # stiff, critically damped contacts: MuJoCo's stiffest, 2 physics steps
+GRAIN_SOLREF = [0.005, 1.0]  # stiff, critically damped contacts (2.5 physics steps)
 CONTAINER_FRICTION = [0.6, 0.005, 0.0001]
 PLATE_FRICTION = [0.9, 0.005, 0.0003]  # with condim 6: rolling resistance stops poured grains
 PLATE_R = 0.09  # inner (usable) radius
@@ -135,9 +127,7 @@ class PourSeasoning(Task):
         R, H, mass = CONTAINERS[variant]
         # Per-task solver settings (the scene default is elliptic cones with impratio 10): a pile
         # of free, frictional grains is several times cheaper to solve with pyramidal cones;
-        # impratio back to the MuJoCo default.  Newton solver, default iterations and tolerance; a
-        # longer physics step than the other scenes' (the module docstring).
-        spec.option.timestep = PHYSICS_DT
+        # impratio back to the MuJoCo default.  Newton solver, default iterations and tolerance.
         spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
         spec.option.impratio = 1.0
         spec.option.noslip_iterations = NOSLIP_ITERATIONS  # a grip that holds, not creeps
